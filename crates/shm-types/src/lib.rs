@@ -1,0 +1,217 @@
+//! The payloads that cross iceoryx2 shared memory between actors and the learner.
+//!
+//! Everything here is `#[repr(C)]`, fixed-size and free of pointers, so that a
+//! sample can be written in place by one process and read in place by another.
+//! The layout is part of the protocol: any change to a field, a capacity or an
+//! order bumps [`LAYOUT_VERSION`] and the version in the `type_name`, so that a
+//! process built against another layout is refused by iceoryx2 at service
+//! opening (`IncompatibleTypes`) instead of reading garbage.
+//!
+//! This crate knows nothing of physics or of neural networks: it only fixes the
+//! bytes. The actor writes the world straight into a [`Transition`]; the
+//! learner batches from the same memory.
+
+#![deny(missing_docs)]
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Version of the memory layout of every payload in this crate.
+///
+/// It is repeated in each payload's `type_name` (checked by a test).
+pub const LAYOUT_VERSION: u32 = 1;
+
+/// Largest number of obstacles a transition can carry.
+pub const MAX_OBSTACLES: usize = 16;
+
+/// Largest number of graph nodes: robot, target and the obstacles.
+pub const MAX_NODES: usize = MAX_OBSTACLES + 2;
+
+/// Features per node: `(px, py, vx, vy, hx, hy)` (SPEC section 6).
+pub const NODE_FEATURES: usize = 6;
+
+/// Action dimension: the left and right wheel commands.
+pub const ACTION_DIM: usize = 2;
+
+/// Transitions per trajectory chunk.
+///
+/// 256 transitions of one environment make a chunk of about 450 KB: large
+/// enough that the per-sample cost of a send and a wake-up is amortised over
+/// many steps, small enough that a learner never waits long for the last one.
+pub const CHUNK_CAPACITY: usize = 256;
+
+/// Bit flags of a [`Transition`].
+pub mod flags {
+    /// The episode ended at this step by termination (reached or out of map).
+    pub const TERMINATED: u32 = 1 << 0;
+    /// The episode ended at this step by the time limit.
+    pub const TRUNCATED: u32 = 1 << 1;
+    /// The robot was inside an obstacle's collision range at this step.
+    pub const COLLIDED_NOW: u32 = 1 << 2;
+    /// The episode ended successfully: target reached, never collided.
+    pub const SUCCESS: u32 = 1 << 3;
+    /// The episode ended by reaching the target (with or without collisions).
+    pub const REACHED: u32 = 1 << 4;
+    /// The episode ended by leaving the map.
+    pub const OUT_OF_MAP: u32 = 1 << 5;
+}
+
+/// One step of one environment, as the learner needs it for PPO.
+///
+/// Node `0` is the robot, node `1` the target, nodes `2..2 + n_obstacles`
+/// the obstacles; slots past the scene's node count are zero.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("fam_hgnn::Transition@v1")]
+#[repr(C)]
+pub struct Transition {
+    /// Node features of the observation the action was taken in.
+    pub nodes: [[f32; NODE_FEATURES]; MAX_NODES],
+    /// FAM attention `attention[src][dst]` of the edge `src -> dst`
+    /// (the diagonal and padded slots are zero).
+    pub attention: [[f32; MAX_NODES]; MAX_NODES],
+    /// The unclipped Gaussian sample the policy drew.
+    pub action: [f32; ACTION_DIM],
+    /// Log-probability of `action` under the policy that drew it.
+    pub log_prob: f32,
+    /// The value estimate of the observation.
+    pub value: f32,
+    /// The environment's reward for this step.
+    pub reward: f32,
+    /// On a truncated step, the value of the final observation (for the
+    /// time-limit bootstrap); zero otherwise.
+    pub truncation_value: f32,
+    /// Number of obstacles in this scene.
+    pub n_obstacles: u32,
+    /// Bit set of [`flags`].
+    pub flags: u32,
+}
+
+/// Header of a [`TrajectoryChunk`].
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[type_name("fam_hgnn::ChunkHeader@v1")]
+#[repr(C)]
+pub struct ChunkHeader {
+    /// Must equal [`LAYOUT_VERSION`]; checked on arrival as a second guard.
+    pub layout_version: u32,
+    /// The actor process that collected the chunk.
+    pub actor_id: u32,
+    /// The environment slot within that actor.
+    pub env_id: u32,
+    /// The policy version the transitions were collected with.
+    pub policy_version: u32,
+    /// Sequence number of this chunk within its environment.
+    pub seq: u64,
+    /// Number of valid transitions, at most [`CHUNK_CAPACITY`].
+    pub len: u32,
+    /// Reserved, zero.
+    pub _pad: u32,
+    /// Value of the observation that follows the last transition (the GAE
+    /// bootstrap at a segment's end).
+    pub next_value: f32,
+    /// Reserved, zero.
+    pub _pad2: u32,
+}
+
+/// A contiguous segment of one environment's trajectory: the unit an actor
+/// sends to the learner.
+#[derive(Debug, ZeroCopySend)]
+#[type_name("fam_hgnn::TrajectoryChunk@v1")]
+#[repr(C)]
+pub struct TrajectoryChunk {
+    /// Who sent it, with which policy, and how much of it is valid.
+    pub header: ChunkHeader,
+    /// The transitions, in time order; only `header.len` are valid.
+    pub transitions: [Transition; CHUNK_CAPACITY],
+}
+
+impl TrajectoryChunk {
+    /// The valid transitions.
+    pub fn valid(&self) -> &[Transition] {
+        &self.transitions[..(self.header.len as usize).min(CHUNK_CAPACITY)]
+    }
+}
+
+impl Transition {
+    /// A transition with every field zero.
+    pub const ZERO: Transition = Transition {
+        nodes: [[0.0; NODE_FEATURES]; MAX_NODES],
+        attention: [[0.0; MAX_NODES]; MAX_NODES],
+        action: [0.0; ACTION_DIM],
+        log_prob: 0.0,
+        value: 0.0,
+        reward: 0.0,
+        truncation_value: 0.0,
+        n_obstacles: 0,
+        flags: 0,
+    };
+
+    /// Whether the episode ended at this step, for any reason.
+    pub fn done(&self) -> bool {
+        self.flags & (flags::TERMINATED | flags::TRUNCATED) != 0
+    }
+}
+
+impl Default for Transition {
+    fn default() -> Self {
+        Self::ZERO
+    }
+}
+
+// Compile-time guards of the layout: a change here must be deliberate, and
+// comes with a new LAYOUT_VERSION.
+const _: () = {
+    use core::mem::{align_of, size_of};
+    assert!(
+        size_of::<Transition>() == 4 * (MAX_NODES * NODE_FEATURES + MAX_NODES * MAX_NODES + ACTION_DIM + 6)
+    );
+    assert!(size_of::<Transition>() == 1760);
+    assert!(align_of::<Transition>() == 4);
+    assert!(size_of::<ChunkHeader>() == 40);
+    assert!(align_of::<ChunkHeader>() == 8);
+    assert!(size_of::<TrajectoryChunk>() == 40 + CHUNK_CAPACITY * 1760);
+    assert!(align_of::<TrajectoryChunk>() == 8);
+    assert!(MAX_NODES == 18);
+};
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn type_name_of<T: ZeroCopySend>() -> &'static str {
+        // SAFETY: only reads the derive's constant string.
+        unsafe { <T as ZeroCopySend>::type_name() }
+    }
+
+    #[test]
+    fn every_type_name_carries_the_layout_version() {
+        let suffix = format!("@v{LAYOUT_VERSION}");
+        for name in [
+            type_name_of::<Transition>(),
+            type_name_of::<ChunkHeader>(),
+            type_name_of::<TrajectoryChunk>(),
+        ] {
+            assert!(name.ends_with(&suffix), "{name} lacks {suffix}");
+        }
+    }
+
+    #[test]
+    fn valid_never_reads_past_capacity() {
+        let mut chunk: Box<TrajectoryChunk> = Box::new(TrajectoryChunk {
+            header: ChunkHeader::default(),
+            transitions: [Transition::ZERO; CHUNK_CAPACITY],
+        });
+        chunk.header.len = 3;
+        assert_eq!(chunk.valid().len(), 3);
+        chunk.header.len = u32::MAX;
+        assert_eq!(chunk.valid().len(), CHUNK_CAPACITY);
+    }
+
+    #[test]
+    fn done_covers_both_endings() {
+        let mut t = Transition::ZERO;
+        assert!(!t.done());
+        t.flags = flags::TRUNCATED;
+        assert!(t.done());
+        t.flags = flags::TERMINATED | flags::SUCCESS;
+        assert!(t.done());
+    }
+}
