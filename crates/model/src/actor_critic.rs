@@ -1,0 +1,145 @@
+//! The policy and value heads on the graph network's readout, and the
+//! Gaussian policy they define (SPEC section 7, SB3 conventions).
+
+use candle_core::{Result, Tensor, D};
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
+use shm_types::ACTION_DIM;
+
+use crate::batch::GraphBatch;
+use crate::config::ModelConfig;
+use crate::fam_hgnn::{Dense, FamHgnn};
+use crate::ops;
+use crate::params::{orthogonal, ParamSet};
+
+/// `ln(2 pi) / 2`.
+const HALF_LN_TWO_PI: f32 = 0.918_938_5;
+
+/// The graph network, a policy MLP for the action means, a value MLP, and
+/// a state-independent log standard deviation. The graph network is shared
+/// by both heads.
+#[derive(Debug, Clone)]
+pub struct ActorCritic {
+    /// Every trainable parameter, in a fixed order.
+    pub params: ParamSet,
+    /// The graph embedding.
+    pub gnn: FamHgnn,
+    policy_head: Vec<Dense>,
+    value_head: Vec<Dense>,
+    /// `[ACTION_DIM]`.
+    pub log_std: Tensor,
+    config: ModelConfig,
+}
+
+/// What one forward pass gives.
+#[derive(Debug, Clone)]
+pub struct PolicyOutput {
+    /// Action means, `[B, ACTION_DIM]`.
+    pub mean: Tensor,
+    /// Value estimates, `[B]`.
+    pub value: Tensor,
+}
+
+impl ActorCritic {
+    /// A freshly initialised model: Xavier-uniform graph weights, orthogonal
+    /// heads (gain sqrt 2 hidden, 0.01 action, 1 value), zero biases.
+    pub fn new(cfg: &ModelConfig) -> Result<Self> {
+        cfg.validate().map_err(candle_core::Error::msg)?;
+        let mut rng = Pcg64Mcg::seed_from_u64(cfg.init_seed);
+        let mut params = ParamSet::default();
+        let gnn = FamHgnn::new(&mut params, &mut rng, cfg)?;
+        let policy_head = mlp(
+            &mut params,
+            &mut rng,
+            "pi",
+            gnn.readout_dim(),
+            &cfg.head_sizes,
+            ACTION_DIM,
+            0.01,
+        )?;
+        let value_head = mlp(
+            &mut params,
+            &mut rng,
+            "vf",
+            gnn.readout_dim(),
+            &cfg.head_sizes,
+            1,
+            1.0,
+        )?;
+        let log_std = params.add("log_std", vec![cfg.log_std_init; ACTION_DIM], &[ACTION_DIM])?;
+        Ok(Self {
+            params,
+            gnn,
+            policy_head,
+            value_head,
+            log_std,
+            config: cfg.clone(),
+        })
+    }
+
+    /// The configuration the model was built from.
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// Action means and values of a batch.
+    pub fn forward(&self, batch: &GraphBatch) -> Result<PolicyOutput> {
+        let features = self.gnn.forward(batch)?;
+        let mean = run_mlp(&self.policy_head, &features)?;
+        let value = run_mlp(&self.value_head, &features)?.squeeze(D::Minus1)?;
+        Ok(PolicyOutput { mean, value })
+    }
+
+    /// Log-density of `actions` `[B, ACTION_DIM]` under `N(mean, exp(log_std))`, `[B]`.
+    pub fn log_prob(&self, mean: &Tensor, actions: &Tensor) -> Result<Tensor> {
+        let inv_std = self.log_std.neg()?.exp()?;
+        let z = (actions - mean)?.broadcast_mul(&inv_std)?;
+        let per_dim = ((z.sqr()? * -0.5)?.broadcast_sub(&self.log_std)? - HALF_LN_TWO_PI as f64)?;
+        per_dim.sum(D::Minus1)
+    }
+
+    /// The log standard deviation as numbers.
+    pub fn log_std_values(&self) -> Result<Vec<f32>> {
+        self.log_std.to_vec1::<f32>()
+    }
+}
+
+/// Hidden layers with tanh, then a linear output layer.
+fn mlp(
+    params: &mut ParamSet,
+    rng: &mut Pcg64Mcg,
+    name: &str,
+    inp: usize,
+    hidden: &[usize],
+    out: usize,
+    out_gain: f32,
+) -> Result<Vec<Dense>> {
+    let mut layers = Vec::new();
+    let mut prev = inp;
+    let sizes = hidden
+        .iter()
+        .map(|&h| (h, std::f32::consts::SQRT_2))
+        .chain([(out, out_gain)]);
+    for (k, (size, gain)) in sizes.enumerate() {
+        let w = params.add(
+            format!("{name}.{k}.weight"),
+            orthogonal(rng, size, prev, gain),
+            &[size, prev],
+        )?;
+        let b = params.add(format!("{name}.{k}.bias"), vec![0.0; size], &[size])?;
+        layers.push(Dense { w, b });
+        prev = size;
+    }
+    Ok(layers)
+}
+
+fn run_mlp(layers: &[Dense], x: &Tensor) -> Result<Tensor> {
+    let mut h = x.clone();
+    for (k, layer) in layers.iter().enumerate() {
+        h = layer.apply(&h)?;
+        if k + 1 < layers.len() {
+            h = ops::fast_tanh(&h)?;
+        }
+    }
+    Ok(h)
+}

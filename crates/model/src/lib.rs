@@ -1,0 +1,24 @@
+//! FAM-HGNN in candle: the network that both the actors (to act) and the
+//! learner (to train) run.
+//!
+//! A [`batch::GraphBatch`] of same-size scene graphs, with the FAM attention
+//! the actors computed, goes through the [`fam_hgnn::FamHgnn`] graph network
+//! and the [`actor_critic::ActorCritic`] heads. Parameters live in a
+//! [`params::ParamSet`] with a flat view for optimisers, checkpoints and the
+//! weight broadcast.
+
+#![deny(missing_docs)]
+
+pub mod actor_critic;
+pub mod batch;
+pub mod config;
+pub mod fam_hgnn;
+pub mod ops;
+pub mod params;
+
+#[cfg(test)]
+mod tests;
+
+pub use actor_critic::{ActorCritic, PolicyOutput};
+pub use batch::GraphBatch;
+pub use config::{Activation, ModelConfig, ModelKind};
