@@ -7,6 +7,7 @@
 
 use std::path::Path;
 
+pub use model::{Activation, ModelConfig, ModelKind};
 use serde::{Deserialize, Serialize};
 use shm_types::MAX_OBSTACLES;
 
@@ -51,6 +52,96 @@ pub struct Config {
     pub fam: FamConfig,
     /// The artificial potential field baseline (SPEC section 10).
     pub apf: ApfConfig,
+    /// The policy network (SPEC section 7).
+    pub model: ModelConfig,
+    /// PPO (SPEC section 8).
+    pub ppo: PpoConfig,
+    /// The run: seed and bookkeeping.
+    pub run: RunConfig,
+}
+
+/// PPO with Stable-Baselines3 semantics (SPEC section 8, paper Table 4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Environments collected in parallel.
+    pub n_envs: usize,
+    /// Steps per environment per iteration.
+    pub n_steps: usize,
+    /// Transitions per minibatch.
+    pub minibatch_size: usize,
+    /// Passes over the iteration's transitions, at most.
+    pub epochs: usize,
+    /// Target KL; the epochs stop once approx KL exceeds `kl_stop_factor * target_kl`.
+    pub target_kl: f32,
+    /// Factor on `target_kl` for the early stop (SB3: 1.5).
+    pub kl_stop_factor: f32,
+    /// Adam learning rate.
+    pub learning_rate: f32,
+    /// Adam epsilon.
+    pub adam_eps: f32,
+    /// Discount.
+    pub gamma: f32,
+    /// GAE lambda.
+    pub gae_lambda: f32,
+    /// Clip range of the probability ratio.
+    pub clip_range: f32,
+    /// Value-loss coefficient.
+    pub vf_coef: f32,
+    /// Entropy coefficient.
+    pub ent_coef: f32,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f32,
+    /// Iterations of collect-then-update.
+    pub iterations: usize,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            n_envs: 4,
+            n_steps: 20480,
+            minibatch_size: 2048,
+            epochs: 40,
+            target_kl: 0.005,
+            kl_stop_factor: 1.5,
+            learning_rate: 3e-4,
+            adam_eps: 1e-5,
+            gamma: 0.99,
+            gae_lambda: 0.97,
+            clip_range: 0.2,
+            vf_coef: 0.5,
+            ent_coef: 0.0,
+            max_grad_norm: 0.5,
+            iterations: 300,
+        }
+    }
+}
+
+impl PpoConfig {
+    /// Transitions per iteration.
+    pub fn batch_size(&self) -> usize {
+        self.n_envs * self.n_steps
+    }
+}
+
+/// What identifies and paces a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// The run's seed: environments, sampling and minibatch order derive from it.
+    pub seed: u64,
+    /// Write a checkpoint every this many iterations (and after the last).
+    pub checkpoint_every: usize,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            seed: 0,
+            checkpoint_every: 1,
+        }
+    }
 }
 
 /// The world: map, robot, target, obstacles and episode limits.
@@ -347,6 +438,38 @@ impl Config {
         non_negative("apf.v", a.v)?;
         positive("apf.d", a.d)?;
         positive("apf.min_clearance", a.min_clearance)?;
+
+        if let Err((field, problem)) = self.model.validate() {
+            return Err(ConfigError::Invalid { field, problem });
+        }
+
+        let p = &self.ppo;
+        at_least_one("ppo.n_envs", p.n_envs)?;
+        at_least_one("ppo.n_steps", p.n_steps)?;
+        at_least_one("ppo.minibatch_size", p.minibatch_size)?;
+        at_least_one("ppo.epochs", p.epochs)?;
+        at_least_one("ppo.iterations", p.iterations)?;
+        if p.minibatch_size > p.batch_size() {
+            return invalid(
+                "ppo.minibatch_size",
+                format!(
+                    "must not exceed ppo.n_envs * ppo.n_steps = {}, got {}",
+                    p.batch_size(),
+                    p.minibatch_size
+                ),
+            );
+        }
+        positive("ppo.target_kl", p.target_kl)?;
+        positive("ppo.kl_stop_factor", p.kl_stop_factor)?;
+        positive("ppo.learning_rate", p.learning_rate)?;
+        positive("ppo.adam_eps", p.adam_eps)?;
+        unit_interval("ppo.gamma", p.gamma)?;
+        unit_interval("ppo.gae_lambda", p.gae_lambda)?;
+        positive("ppo.clip_range", p.clip_range)?;
+        non_negative("ppo.vf_coef", p.vf_coef)?;
+        non_negative("ppo.ent_coef", p.ent_coef)?;
+        positive("ppo.max_grad_norm", p.max_grad_norm)?;
+        at_least_one("run.checkpoint_every", self.run.checkpoint_every)?;
         Ok(())
     }
 }
@@ -388,6 +511,21 @@ fn non_negative(field: &'static str, v: f32) -> Result<(), ConfigError> {
     finite(field, v)?;
     if v < 0.0 {
         return invalid(field, format!("must not be negative, got {v}"));
+    }
+    Ok(())
+}
+
+fn at_least_one(field: &'static str, v: usize) -> Result<(), ConfigError> {
+    if v == 0 {
+        return invalid(field, "must be at least 1, got 0");
+    }
+    Ok(())
+}
+
+fn unit_interval(field: &'static str, v: f32) -> Result<(), ConfigError> {
+    finite(field, v)?;
+    if !(0.0..=1.0).contains(&v) {
+        return invalid(field, format!("must lie in [0, 1], got {v}"));
     }
     Ok(())
 }
@@ -446,6 +584,19 @@ mod tests {
         assert!(err.to_string().contains("16"), "{err}");
         assert!(Config::from_toml("[world]\nobstacles = 0\n").is_err());
         assert!(Config::from_toml("[world]\nobstacles = 16\n").is_ok());
+    }
+
+    #[test]
+    fn ppo_and_model_values_are_checked() {
+        let err = Config::from_toml("[ppo]\nminibatch_size = 100000\n").unwrap_err();
+        assert!(err.to_string().contains("ppo.minibatch_size"), "{err}");
+        let err = Config::from_toml("[ppo]\ngamma = 1.5\n").unwrap_err();
+        assert!(err.to_string().contains("ppo.gamma"), "{err}");
+        let err = Config::from_toml("[model]\ngnn_sizes = []\n").unwrap_err();
+        assert!(err.to_string().contains("model.gnn_sizes"), "{err}");
+        let err = Config::from_toml("[model]\nkind = \"transformer\"\n").unwrap_err();
+        assert!(err.to_string().contains("transformer"), "{err}");
+        assert_eq!(Config::default().ppo.batch_size(), 81_920);
     }
 
     #[test]

@@ -15,6 +15,7 @@ pub mod eval;
 pub mod fam;
 pub mod fam_io;
 pub mod graph;
+pub mod network_policy;
 pub mod observation;
 pub mod policy;
 pub mod render;

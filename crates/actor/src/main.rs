@@ -12,6 +12,7 @@ use actor::apf::Apf;
 use actor::config::{check_obstacle_count, Config};
 use actor::eval::{evaluate, EvalRow};
 use actor::fam::Fam;
+use actor::network_policy::NetworkPolicy;
 use actor::policy::Policy;
 
 #[derive(Parser)]
@@ -85,6 +86,7 @@ enum Command {
 }
 
 fn main() {
+    model::configure_threads();
     if let Err(err) = run(Cli::parse()) {
         eprintln!("error: {err:#}");
         std::process::exit(1);
@@ -186,12 +188,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `apf`, or a checkpoint file. A checkpoint acts in the world of the
+/// config given (`--config`, default the SPEC's), whatever it was trained in.
 fn load_policy(name: &str, config: &Config) -> anyhow::Result<Box<dyn Policy>> {
     match name {
         "apf" => Ok(Box::new(Apf::new(&config.apf, &config.world))),
-        path => bail!(
-            "unknown policy `{path}`: this build knows `apf`; trained checkpoints arrive with the learner"
-        ),
+        path => {
+            let path = std::path::Path::new(path);
+            if !path.exists() {
+                bail!(
+                    "unknown policy `{}`: neither `apf` nor an existing checkpoint file",
+                    path.display()
+                );
+            }
+            let (policy, _trained_with) = NetworkPolicy::load(path)?;
+            Ok(Box::new(policy))
+        }
     }
 }
 

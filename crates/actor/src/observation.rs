@@ -53,6 +53,21 @@ impl GraphObservation {
     pub fn n_nodes(&self) -> usize {
         self.n_obstacles + 2
     }
+
+    /// Writes the compact form of a graph of `N = n_nodes()` nodes: `N * 6`
+    /// node values and the `N * N` attention block, row-major, as a
+    /// [`model::GraphBatch`] row.
+    pub fn write_compact(&self, nodes: &mut [f32], attention: &mut [f32]) {
+        let n = self.n_nodes();
+        assert_eq!(nodes.len(), n * NODE_FEATURES, "node buffer size");
+        assert_eq!(attention.len(), n * n, "attention buffer size");
+        for (dst, src) in nodes.chunks_exact_mut(NODE_FEATURES).zip(&self.nodes) {
+            dst.copy_from_slice(src);
+        }
+        for (dst, src) in attention.chunks_exact_mut(n).zip(&self.attention) {
+            dst.copy_from_slice(&src[..n]);
+        }
+    }
 }
 
 #[cfg(test)]

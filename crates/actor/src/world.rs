@@ -13,6 +13,7 @@ use glam::Vec2;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use rapier2d::prelude::*;
+use serde::{Deserialize, Serialize};
 use shm_types::{MAX_NODES, MAX_OBSTACLES, NODE_FEATURES};
 
 use crate::config::{check_obstacle_count, ConfigError, RewardConfig, WorldConfig};
@@ -87,10 +88,57 @@ impl Physics {
         self.world.bodies[self.robot].translation()
     }
 
+    /// The exact pose: translation and the rotation's `(cos, sin)`.
+    fn pose(&self) -> ([f32; 2], [f32; 2]) {
+        let body = &self.world.bodies[self.robot];
+        let (t, r) = (body.translation(), body.rotation());
+        ([t.x, t.y], [r.re, r.im])
+    }
+
+    fn set_pose(&mut self, translation: [f32; 2], rotation: [f32; 2]) {
+        let mut pose = Pose::new(Vec2::from(translation), 0.0);
+        pose.rotation.re = rotation[0];
+        pose.rotation.im = rotation[1];
+        let body = &mut self.world.bodies[self.robot];
+        body.set_position(pose, true);
+        body.set_linvel(Vector::ZERO, true);
+        body.set_angvel(0.0, true);
+    }
+
     fn heading(&self) -> Vec2 {
         let rot = self.world.bodies[self.robot].rotation();
         Vec2::new(rot.re, rot.im)
     }
+}
+
+/// Everything that makes a world's episode, to the bit: saved in a
+/// checkpoint so that a resumed run continues each episode exactly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorldState {
+    /// Robot translation.
+    pub translation: [f32; 2],
+    /// Robot rotation as `(cos, sin)`.
+    pub rotation: [f32; 2],
+    /// Linear velocity set on the last step.
+    pub velocity: [f32; 2],
+    /// Target centre.
+    pub target: [f32; 2],
+    /// Obstacle centres.
+    pub obstacles: Vec<[f32; 2]>,
+    /// Centre distances to each obstacle after the last step.
+    pub obstacle_dist: Vec<f32>,
+    /// Centre distance to the target after the last step.
+    pub target_dist: f32,
+    /// Steps taken in the episode.
+    pub steps: u32,
+    /// Whether the episode has collided.
+    pub collided: bool,
+    /// Steps spent in collision.
+    pub collision_steps: u32,
+    /// Return so far.
+    pub episode_return: f32,
+    /// Whether the episode has ended.
+    pub done: bool,
 }
 
 /// One episode of the obstacle-avoidance task.
@@ -345,6 +393,60 @@ impl World {
         &self.cfg
     }
 
+    /// The exact state of the episode.
+    pub fn state(&self) -> WorldState {
+        let (translation, rotation) = self.physics.pose();
+        let n = self.n_obstacles;
+        WorldState {
+            translation,
+            rotation,
+            velocity: self.velocity.into(),
+            target: self.target.into(),
+            obstacles: self.obstacles[..n].iter().map(|&o| o.into()).collect(),
+            obstacle_dist: self.obstacle_dist[..n].to_vec(),
+            target_dist: self.target_dist,
+            steps: self.steps,
+            collided: self.collided,
+            collision_steps: self.collision_steps,
+            episode_return: self.episode_return,
+            done: self.done,
+        }
+    }
+
+    /// Continues from a saved state; stepping on gives the same episode as
+    /// the world the state was taken from.
+    pub fn restore(&mut self, s: &WorldState) -> Result<(), ConfigError> {
+        check_obstacle_count("world state obstacles", s.obstacles.len())?;
+        if s.obstacle_dist.len() != s.obstacles.len() {
+            return Err(ConfigError::Invalid {
+                field: "world state obstacle_dist",
+                problem: format!(
+                    "{} distances for {} obstacles",
+                    s.obstacle_dist.len(),
+                    s.obstacles.len()
+                ),
+            });
+        }
+        let n = s.obstacles.len();
+        self.n_obstacles = n;
+        self.cfg.obstacles = n;
+        self.physics.set_pose(s.translation, s.rotation);
+        self.velocity = s.velocity.into();
+        self.target = s.target.into();
+        for i in 0..n {
+            self.obstacles[i] = s.obstacles[i].into();
+            self.obstacle_dist[i] = s.obstacle_dist[i];
+        }
+        self.target_dist = s.target_dist;
+        self.steps = s.steps;
+        self.collided = s.collided;
+        self.collision_steps = s.collision_steps;
+        self.episode_return = s.episode_return;
+        self.done = s.done;
+        self.scene_id = next_scene_id();
+        Ok(())
+    }
+
     /// Places the robot at a pose, at rest, without touching the episode's
     /// counters. For tests and scripted scenes.
     pub fn teleport(&mut self, position: Vec2, heading_angle: f32) {
@@ -562,6 +664,30 @@ mod tests {
         };
         assert_eq!(run(42), run(42));
         assert_ne!(run(42), run(43));
+    }
+
+    #[test]
+    fn a_restored_state_continues_the_episode_bit_for_bit() {
+        let mut a = world();
+        a.reset(11);
+        for i in 0..300 {
+            a.step([(i % 5) as f32 / 2.5 - 1.0, 0.7]);
+        }
+        let saved = a.state();
+        let mut b = world();
+        b.reset(99);
+        b.restore(&saved).unwrap();
+        assert_eq!(b.state(), saved);
+        for i in 0..500 {
+            if a.is_done() {
+                break;
+            }
+            let act = [0.9, (i % 3) as f32 / 1.5 - 1.0];
+            let (sa, sb) = (a.step(act), b.step(act));
+            assert_eq!(sa, sb);
+            assert_eq!(a.observation(), b.observation());
+        }
+        assert_eq!(a.state(), b.state());
     }
 
     #[test]

@@ -44,7 +44,8 @@ impl ActorCritic {
     /// A freshly initialised model: Xavier-uniform graph weights, orthogonal
     /// heads (gain sqrt 2 hidden, 0.01 action, 1 value), zero biases.
     pub fn new(cfg: &ModelConfig) -> Result<Self> {
-        cfg.validate().map_err(candle_core::Error::msg)?;
+        cfg.validate()
+            .map_err(|(field, problem)| candle_core::Error::msg(format!("`{field}` {problem}")))?;
         let mut rng = Pcg64Mcg::seed_from_u64(cfg.init_seed);
         let mut params = ParamSet::default();
         let gnn = FamHgnn::new(&mut params, &mut rng, cfg)?;
@@ -142,4 +143,40 @@ fn run_mlp(layers: &[Dense], x: &Tensor) -> Result<Tensor> {
         }
     }
     Ok(h)
+}
+
+/// A Gaussian sample `mean + exp(log_std) * noise` (with `noise` standard
+/// normal) and its log-density, as the rollout stores them: the action is
+/// unclipped, the environment clips it.
+pub fn gaussian_sample(
+    mean: [f32; ACTION_DIM],
+    log_std: [f32; ACTION_DIM],
+    noise: [f32; ACTION_DIM],
+) -> ([f32; ACTION_DIM], f32) {
+    let mut action = [0.0; ACTION_DIM];
+    let mut log_prob = 0.0;
+    for k in 0..ACTION_DIM {
+        action[k] = mean[k] + log_std[k].exp() * noise[k];
+        log_prob += -0.5 * noise[k] * noise[k] - log_std[k] - HALF_LN_TWO_PI;
+    }
+    (action, log_prob)
+}
+
+impl ActorCritic {
+    /// The Gaussian policy's entropy, `sum(log_std + (1 + ln 2 pi) / 2)`, a scalar tensor.
+    pub fn entropy(&self) -> Result<Tensor> {
+        (self.log_std.clone() + (0.5 + HALF_LN_TWO_PI) as f64)?.sum_all()
+    }
+
+    /// Means and values of a batch as plain numbers.
+    pub fn act(&self, batch: &GraphBatch) -> Result<(Vec<[f32; ACTION_DIM]>, Vec<f32>)> {
+        let out = self.forward(batch)?;
+        let means = out
+            .mean
+            .to_vec2::<f32>()?
+            .into_iter()
+            .map(|m| [m[0], m[1]])
+            .collect();
+        Ok((means, out.value.to_vec1::<f32>()?))
+    }
 }

@@ -54,24 +54,24 @@ impl Default for ModelConfig {
 }
 
 impl ModelConfig {
-    /// Checks the sizes; the error names the field.
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks the sizes; an error is the field's dotted name and the problem.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
         if self.gnn_sizes.is_empty() || self.gnn_sizes.contains(&0) {
-            return Err(format!(
-                "`model.gnn_sizes` must be non-empty and positive, got {:?}",
-                self.gnn_sizes
+            return Err((
+                "model.gnn_sizes",
+                format!("must be non-empty and positive, got {:?}", self.gnn_sizes),
             ));
         }
         if self.head_sizes.contains(&0) {
-            return Err(format!(
-                "`model.head_sizes` must be positive, got {:?}",
-                self.head_sizes
+            return Err((
+                "model.head_sizes",
+                format!("must be positive, got {:?}", self.head_sizes),
             ));
         }
         if !self.log_std_init.is_finite() {
-            return Err(format!(
-                "`model.log_std_init` must be finite, got {}",
-                self.log_std_init
+            return Err((
+                "model.log_std_init",
+                format!("must be finite, got {}", self.log_std_init),
             ));
         }
         Ok(())

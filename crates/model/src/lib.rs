@@ -11,6 +11,7 @@
 
 pub mod actor_critic;
 pub mod batch;
+pub mod checkpoint;
 pub mod config;
 pub mod fam_hgnn;
 pub mod ops;
@@ -19,6 +20,18 @@ pub mod params;
 #[cfg(test)]
 mod tests;
 
-pub use actor_critic::{ActorCritic, PolicyOutput};
+pub use actor_critic::{gaussian_sample, ActorCritic, PolicyOutput};
 pub use batch::GraphBatch;
 pub use config::{Activation, ModelConfig, ModelKind};
+
+/// Sets the thread counts candle needs on this kind of machine, unless the
+/// user set them: unset, candle re-reads `/proc/cpuinfo` on every matmul, and
+/// one thread is the fastest for these small matrices. Call it first in
+/// `main`, before any other thread exists.
+pub fn configure_threads() {
+    for var in ["RAYON_NUM_THREADS", "CANDLE_NUM_THREADS"] {
+        if std::env::var_os(var).is_none() {
+            std::env::set_var(var, "1");
+        }
+    }
+}

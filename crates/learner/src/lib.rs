@@ -1,0 +1,20 @@
+//! The learner of FAM-HGNN: PPO with Stable-Baselines3 semantics on candle.
+//!
+//! A [`source::TransitionSource`] fills a [`rollout::RolloutBuffer`] with one
+//! iteration of on-policy transitions; [`gae`] turns rewards into advantages;
+//! [`ppo::update`] runs the epochs of minibatch steps ([`loss`], [`adam`]);
+//! [`train`] drives the loop, writes `metrics.csv` and checkpoints, and
+//! resumes; [`plot`] draws the curves.
+
+#![deny(missing_docs)]
+
+pub mod adam;
+pub mod bench;
+pub mod gae;
+pub mod loss;
+pub mod metrics;
+pub mod plot;
+pub mod ppo;
+pub mod rollout;
+pub mod source;
+pub mod train;

@@ -1,0 +1,138 @@
+//! The `learner` command: train, plot, benchmark.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+
+use actor::config::Config;
+use learner::source::LocalSource;
+use learner::train::{train, RunOptions};
+
+#[derive(Parser)]
+#[command(name = "learner", version, about = "FAM-HGNN learner: PPO on candle")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Trains a policy, stepping the worlds in this process.
+    Train {
+        /// TOML config (with --resume, optional: the run directory's own is used).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Run directory (default: runs/<config name>-seed<seed>).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// Continue the run directory's run from its latest checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// Stop after this iteration (a budget; --resume continues).
+        #[arg(long)]
+        stop_after: Option<usize>,
+        /// Print one line per iteration instead of a progress bar.
+        #[arg(long)]
+        no_progress: bool,
+    },
+    /// Draws return and success rate against transitions (mean and spread over runs).
+    Plot {
+        /// Run directories (one or more seeds of one setup).
+        #[arg(long = "run-dir", required = true, num_args = 1..)]
+        run_dirs: Vec<PathBuf>,
+        /// Output PNG (default: curves.png in the first run directory).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Times one PPO minibatch step and actor-side forward passes.
+    BenchUpdate {
+        /// TOML config (default: the built-in SPEC values).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Graphs per minibatch.
+        #[arg(long, default_value_t = 2048)]
+        minibatch: usize,
+        /// Repetitions (the median is reported).
+        #[arg(long, default_value_t = 20)]
+        reps: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() {
+    model::configure_threads();
+    if let Err(err) = run(Cli::parse()) {
+        eprintln!("error: {err:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Train {
+            config,
+            run_dir,
+            resume,
+            stop_after,
+            no_progress,
+        } => {
+            let (config, run_dir) = match (config, run_dir, resume) {
+                (_, None, true) => anyhow::bail!("--resume needs the --run-dir of the run to continue"),
+                (None, Some(dir), true) => (Config::load(&dir.join("config.toml"))?, dir),
+                (Some(path), dir, _) => {
+                    let config = Config::load(&path)?;
+                    let stem = path
+                        .file_stem()
+                        .map_or("run".into(), |s| s.to_string_lossy().into_owned());
+                    let dir = dir.unwrap_or_else(|| {
+                        PathBuf::from("runs").join(format!("{stem}-seed{}", config.run.seed))
+                    });
+                    (config, dir)
+                }
+                (None, _, false) => anyhow::bail!("--config is required for a new run"),
+            };
+            let mut source = LocalSource::new(&config)?;
+            let opts = RunOptions {
+                run_dir,
+                resume,
+                stop_after,
+                progress: !no_progress,
+            };
+            train(&config, &mut source, &opts)
+        }
+        Command::Plot { run_dirs, out } => {
+            let out = out.unwrap_or_else(|| run_dirs[0].join("curves.png"));
+            learner::plot::plot_runs(&run_dirs, &out)?;
+            eprintln!("wrote {}", out.display());
+            Ok(())
+        }
+        Command::BenchUpdate {
+            config,
+            minibatch,
+            reps,
+            json,
+        } => {
+            let config = match config {
+                Some(p) => Config::load(&p).context("bench-update config")?,
+                None => Config::default(),
+            };
+            anyhow::ensure!(
+                minibatch > 0 && reps > 0,
+                "--minibatch and --reps must be positive"
+            );
+            let r = learner::bench::bench_update(&config, minibatch, reps)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "minibatch step ({} graphs of {} nodes): {:.2} ms; forward 1 / 16 / 64 graphs: {:.0} / {:.0} / {:.0} us",
+                    r.minibatch, r.nodes, r.update_ms, r.infer_us_b1, r.infer_us_b16, r.infer_us_b64
+                );
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,235 @@
+//! `metrics.csv`: one row per iteration, the figures SPEC section 9 plots.
+
+use std::collections::VecDeque;
+use std::fs::File;
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+
+use crate::ppo::UpdateStats;
+use crate::source::EpisodeRecord;
+
+/// The columns of `metrics.csv`, in order.
+pub const COLUMNS: [&str; 18] = [
+    "iteration",
+    "transitions",
+    "episodes",
+    "mean_return",
+    "success_rate",
+    "approx_kl",
+    "clip_fraction",
+    "policy_loss",
+    "value_loss",
+    "explained_variance",
+    "epochs_completed",
+    "minibatches",
+    "kl_stopped",
+    "grad_norm",
+    "collect_s",
+    "update_s",
+    "transitions_per_s",
+    "wall_s",
+];
+
+/// The columns that depend on the machine's speed, not on the computation.
+pub const TIMING_COLUMNS: [&str; 4] = ["collect_s", "update_s", "transitions_per_s", "wall_s"];
+
+/// One iteration's figures.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IterationMetrics {
+    /// Iterations done.
+    pub iteration: usize,
+    /// Transitions collected so far.
+    pub transitions: u64,
+    /// Episodes finished so far.
+    pub episodes: u64,
+    /// Mean return of the last 100 finished episodes (NaN before the first).
+    pub mean_return: f64,
+    /// Success rate of the last 100 finished episodes.
+    pub success_rate: f64,
+    /// The update's statistics.
+    pub update: UpdateStats,
+    /// Explained variance of the rollout's values.
+    pub explained_variance: f32,
+    /// Seconds collecting.
+    pub collect_s: f64,
+    /// Seconds updating.
+    pub update_s: f64,
+    /// Transitions per second of the whole iteration.
+    pub transitions_per_s: f64,
+    /// Seconds of training so far (across resumes).
+    pub wall_s: f64,
+}
+
+impl IterationMetrics {
+    /// Assembles a row.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        iteration: usize,
+        transitions: u64,
+        episodes: u64,
+        window: &VecDeque<EpisodeRecord>,
+        update: &UpdateStats,
+        explained_variance: f32,
+        collect_s: f64,
+        update_s: f64,
+        transitions_per_s: f64,
+        wall_s: f64,
+    ) -> Self {
+        let n = window.len() as f64;
+        let (mean_return, success_rate) = if window.is_empty() {
+            (f64::NAN, f64::NAN)
+        } else {
+            (
+                window.iter().map(|e| e.episode_return as f64).sum::<f64>() / n,
+                window.iter().filter(|e| e.success).count() as f64 / n,
+            )
+        };
+        Self {
+            iteration,
+            transitions,
+            episodes,
+            mean_return,
+            success_rate,
+            update: update.clone(),
+            explained_variance,
+            collect_s,
+            update_s,
+            transitions_per_s,
+            wall_s,
+        }
+    }
+
+    /// The CSV row.
+    pub fn csv(&self) -> String {
+        let u = &self.update;
+        [
+            self.iteration.to_string(),
+            self.transitions.to_string(),
+            self.episodes.to_string(),
+            format!("{:.6}", self.mean_return),
+            format!("{:.4}", self.success_rate),
+            format!("{:.7}", u.approx_kl),
+            format!("{:.5}", u.clip_fraction),
+            format!("{:.6}", u.policy_loss),
+            format!("{:.6}", u.value_loss),
+            format!("{:.5}", self.explained_variance),
+            u.epochs_completed.to_string(),
+            u.minibatches.to_string(),
+            (u.kl_stopped as u8).to_string(),
+            format!("{:.5}", u.grad_norm),
+            format!("{:.3}", self.collect_s),
+            format!("{:.3}", self.update_s),
+            format!("{:.1}", self.transitions_per_s),
+            format!("{:.2}", self.wall_s),
+        ]
+        .join(",")
+    }
+
+    /// A one-line summary for the log.
+    pub fn summary(&self) -> String {
+        let u = &self.update;
+        format!(
+            "iteration {}: {} transitions, {} episodes, return {:.2}, success {:.0}%, kl {:.5}, clip {:.3}, \
+             pg {:.4}, vf {:.4}, ev {:.3}, epochs {} ({} minibatches{}), {:.0} transitions/s",
+            self.iteration,
+            self.transitions,
+            self.episodes,
+            self.mean_return,
+            100.0 * self.success_rate,
+            u.approx_kl,
+            u.clip_fraction,
+            u.policy_loss,
+            u.value_loss,
+            self.explained_variance,
+            u.epochs_completed,
+            u.minibatches,
+            if u.kl_stopped { ", KL stop" } else { "" },
+            self.transitions_per_s
+        )
+    }
+}
+
+/// An open `metrics.csv`, appended row by row.
+pub struct MetricsFile {
+    file: File,
+}
+
+impl MetricsFile {
+    /// Opens the file for a run at iteration `start`: rows past `start` (from
+    /// an interrupted run) are dropped, so a resumed run never repeats one.
+    pub fn open(path: &Path, start: usize) -> anyhow::Result<Self> {
+        let mut keep = vec![COLUMNS.join(",")];
+        if path.exists() {
+            let reader = BufReader::new(File::open(path)?);
+            for line in reader.lines().skip(1) {
+                let line = line?;
+                let iteration: usize = line.split(',').next().unwrap_or("").parse().unwrap_or(usize::MAX);
+                if iteration <= start {
+                    keep.push(line);
+                }
+            }
+        }
+        let mut file = File::create(path).with_context(|| format!("cannot write {}", path.display()))?;
+        for line in &keep {
+            writeln!(file, "{line}")?;
+        }
+        Ok(Self { file })
+    }
+
+    /// Appends a row and flushes it.
+    pub fn append(&mut self, row: &IterationMetrics) -> anyhow::Result<()> {
+        writeln!(self.file, "{}", row.csv())?;
+        self.file.flush()?;
+        Ok(())
+    }
+}
+
+/// A parsed `metrics.csv`: the header and the rows as numbers.
+#[derive(Debug, Clone)]
+pub struct MetricsTable {
+    /// Column names.
+    pub columns: Vec<String>,
+    /// Rows, NaN where a value did not parse.
+    pub rows: Vec<Vec<f64>>,
+    /// Where it was read from.
+    pub path: PathBuf,
+}
+
+impl MetricsTable {
+    /// Reads a `metrics.csv`.
+    pub fn read(path: &Path) -> anyhow::Result<Self> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let mut lines = text.lines();
+        let columns: Vec<String> = lines
+            .next()
+            .context("empty metrics file")?
+            .split(',')
+            .map(String::from)
+            .collect();
+        let rows = lines
+            .map(|l| l.split(',').map(|v| v.parse().unwrap_or(f64::NAN)).collect())
+            .collect();
+        Ok(Self {
+            columns,
+            rows,
+            path: path.to_path_buf(),
+        })
+    }
+
+    /// A column by name.
+    pub fn column(&self, name: &str) -> anyhow::Result<Vec<f64>> {
+        let k = self
+            .columns
+            .iter()
+            .position(|c| c == name)
+            .with_context(|| format!("{} has no column `{name}`", self.path.display()))?;
+        Ok(self
+            .rows
+            .iter()
+            .map(|r| r.get(k).copied().unwrap_or(f64::NAN))
+            .collect())
+    }
+}

@@ -1,0 +1,119 @@
+//! `learner plot`: training curves of one or more runs (mean and spread over
+//! seeds), as the paper's Figs. 8-10 draw them.
+
+use std::path::Path;
+
+use anyhow::{bail, Context};
+use plotters::prelude::*;
+use plotters::style::{register_font, FontStyle};
+
+use crate::metrics::MetricsTable;
+
+static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+
+/// Mean, min and max across runs at each iteration all of them reached.
+struct Band {
+    x: Vec<f64>,
+    mean: Vec<f64>,
+    lo: Vec<f64>,
+    hi: Vec<f64>,
+}
+
+fn band(tables: &[MetricsTable], column: &str) -> anyhow::Result<Band> {
+    let xs: Vec<Vec<f64>> = tables
+        .iter()
+        .map(|t| t.column("transitions"))
+        .collect::<anyhow::Result<_>>()?;
+    let ys: Vec<Vec<f64>> = tables
+        .iter()
+        .map(|t| t.column(column))
+        .collect::<anyhow::Result<_>>()?;
+    let n = xs.iter().map(Vec::len).min().unwrap_or(0);
+    let mut b = Band {
+        x: vec![],
+        mean: vec![],
+        lo: vec![],
+        hi: vec![],
+    };
+    for i in 0..n {
+        let v: Vec<f64> = ys.iter().map(|y| y[i]).filter(|v| v.is_finite()).collect();
+        if v.is_empty() {
+            continue;
+        }
+        b.x.push(xs[0][i]);
+        b.mean.push(v.iter().sum::<f64>() / v.len() as f64);
+        b.lo.push(v.iter().cloned().fold(f64::MAX, f64::min));
+        b.hi.push(v.iter().cloned().fold(f64::MIN, f64::max));
+    }
+    Ok(b)
+}
+
+/// Draws the return and the success rate against transitions into `out` (PNG).
+pub fn plot_runs(run_dirs: &[impl AsRef<Path>], out: &Path) -> anyhow::Result<()> {
+    if run_dirs.is_empty() {
+        bail!("no run directory given");
+    }
+    let tables: Vec<MetricsTable> = run_dirs
+        .iter()
+        .map(|d| MetricsTable::read(&d.as_ref().join("metrics.csv")))
+        .collect::<anyhow::Result<_>>()?;
+    register_font("sans-serif", FontStyle::Normal, FONT)
+        .map_err(|_| anyhow::anyhow!("cannot load the plot font"))?;
+    let root = BitMapBackend::new(out, (900, 760)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let panels = root.split_evenly((2, 1));
+    let title = format!(
+        "{} run{}",
+        tables.len(),
+        if tables.len() == 1 {
+            ""
+        } else {
+            "s: mean, min-max band"
+        }
+    );
+    for (area, (column, label)) in panels.iter().zip([
+        ("mean_return", "average episodic return"),
+        ("success_rate", "success rate"),
+    ]) {
+        let b = band(&tables, column)?;
+        if b.x.is_empty() {
+            bail!("the runs have no finite `{column}` yet");
+        }
+        let x_max = b.x.last().copied().unwrap_or(1.0).max(1.0);
+        let (mut y_min, mut y_max) = (
+            b.lo.iter().cloned().fold(f64::MAX, f64::min),
+            b.hi.iter().cloned().fold(f64::MIN, f64::max),
+        );
+        if column == "success_rate" {
+            (y_min, y_max) = (0.0, 1.0);
+        } else if y_max - y_min < 1e-9 {
+            (y_min, y_max) = (y_min - 1.0, y_max + 1.0);
+        }
+        let mut chart = ChartBuilder::on(area)
+            .caption(format!("{label} ({title})"), ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0.0..x_max, y_min..y_max)
+            .context("cannot lay out the chart")?;
+        chart
+            .configure_mesh()
+            .x_desc("transitions")
+            .y_desc(label)
+            .label_style(("sans-serif", 13))
+            .draw()?;
+        let upper = b.x.iter().zip(&b.hi).map(|(&x, &y)| (x, y));
+        let lower = b.x.iter().zip(&b.lo).rev().map(|(&x, &y)| (x, y));
+        chart.draw_series(std::iter::once(Polygon::new(
+            upper.chain(lower).collect::<Vec<_>>(),
+            BLUE.mix(0.18),
+        )))?;
+        chart.draw_series(LineSeries::new(
+            b.x.iter().cloned().zip(b.mean.iter().cloned()),
+            BLUE.stroke_width(2),
+        ))?;
+    }
+    root.present()
+        .with_context(|| format!("cannot write {}", out.display()))?;
+    Ok(())
+}

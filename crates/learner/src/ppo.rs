@@ -1,0 +1,111 @@
+//! The PPO update (SPEC section 8, Stable-Baselines3 semantics).
+//!
+//! Per epoch, a fresh permutation of the whole buffer is cut into
+//! minibatches. Each minibatch: normalise its advantages, build the clipped
+//! surrogate and the value loss, and check the approximate KL *before* the
+//! gradient step: past `kl_stop_factor * target_kl` the minibatch is not
+//! applied and the epochs end. Otherwise clip the global gradient norm and
+//! take an Adam step.
+
+use actor::config::PpoConfig;
+use candle_core::{Device, Tensor};
+use model::{ActorCritic, GraphBatch};
+use rand::seq::SliceRandom;
+use rand_pcg::Pcg64Mcg;
+
+use crate::adam::{clip_global_norm, Adam};
+use crate::loss::{minibatch_loss, normalize_advantages};
+use crate::rollout::RolloutBuffer;
+
+/// What an update reports (means over the minibatches that were evaluated).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct UpdateStats {
+    /// Clipped surrogate loss.
+    pub policy_loss: f32,
+    /// Value loss.
+    pub value_loss: f32,
+    /// Approximate KL divergence.
+    pub approx_kl: f32,
+    /// Share of clipped ratios.
+    pub clip_fraction: f32,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f32,
+    /// Whole passes over the buffer.
+    pub epochs_completed: usize,
+    /// Minibatches applied.
+    pub minibatches: usize,
+    /// Whether the KL early stop fired.
+    pub kl_stopped: bool,
+}
+
+/// Runs the epochs of one PPO update on `buffer`; updates `model` in place.
+pub fn update(
+    model: &ActorCritic,
+    adam: &mut Adam,
+    buffer: &RolloutBuffer,
+    advantages: &[f32],
+    returns: &[f32],
+    cfg: &PpoConfig,
+    rng: &mut Pcg64Mcg,
+) -> anyhow::Result<UpdateStats> {
+    let mut indices: Vec<usize> = (0..buffer.len()).collect();
+    let mut params = model.params.to_flat()?;
+    let (mut nodes, mut attention) = (Vec::new(), Vec::new());
+    let mut sums = UpdateStats::default();
+    let mut evaluated = 0usize;
+    'epochs: for _ in 0..cfg.epochs {
+        indices.shuffle(rng);
+        for mb in indices.chunks(cfg.minibatch_size) {
+            buffer.gather_graphs(mb, &mut nodes, &mut attention);
+            let batch = GraphBatch::from_slices(&nodes, &attention, buffer.n_nodes)?;
+            let column = |v: Vec<f32>| Tensor::from_vec(v, mb.len(), &Device::Cpu);
+            let actions: Vec<f32> = mb.iter().flat_map(|&i| buffer.actions[i]).collect();
+            let actions = Tensor::from_vec(actions, (mb.len(), 2), &Device::Cpu)?;
+            let old_log_prob = column(mb.iter().map(|&i| buffer.log_probs[i]).collect())?;
+            let adv = column(normalize_advantages(
+                &mb.iter().map(|&i| advantages[i]).collect::<Vec<_>>(),
+            ))?;
+            let ret = column(mb.iter().map(|&i| returns[i]).collect())?;
+
+            let out = model.forward(&batch)?;
+            let log_prob = model.log_prob(&out.mean, &actions)?;
+            let entropy = model.entropy()?;
+            let loss = minibatch_loss(
+                &log_prob,
+                &old_log_prob,
+                &adv,
+                &out.value,
+                &ret,
+                cfg.clip_range,
+                cfg.vf_coef,
+                Some((&entropy, cfg.ent_coef)),
+            )?;
+            evaluated += 1;
+            sums.policy_loss += loss.policy_loss;
+            sums.value_loss += loss.value_loss;
+            sums.approx_kl += loss.approx_kl;
+            sums.clip_fraction += loss.clip_fraction;
+            if loss.approx_kl > cfg.kl_stop_factor * cfg.target_kl {
+                sums.kl_stopped = true;
+                break 'epochs;
+            }
+
+            let grads = loss.loss.backward()?;
+            let mut flat = model.params.flat_grads(&grads)?;
+            sums.grad_norm += clip_global_norm(&mut flat, cfg.max_grad_norm);
+            adam.step(&mut params, &flat);
+            model.params.set_flat(&params)?;
+            sums.minibatches += 1;
+        }
+        sums.epochs_completed += 1;
+    }
+    let k = evaluated.max(1) as f32;
+    Ok(UpdateStats {
+        policy_loss: sums.policy_loss / k,
+        value_loss: sums.value_loss / k,
+        approx_kl: sums.approx_kl / k,
+        clip_fraction: sums.clip_fraction / k,
+        grad_norm: sums.grad_norm / sums.minibatches.max(1) as f32,
+        ..sums
+    })
+}

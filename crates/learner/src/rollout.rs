@@ -1,0 +1,175 @@
+//! One iteration's transitions, environment-major: each environment's
+//! segment is contiguous, as GAE walks it and as trajectory chunks arrive.
+
+use actor::observation::GraphObservation;
+use shm_types::{ACTION_DIM, NODE_FEATURES};
+
+use crate::gae::{advantages, GaeStep};
+
+/// The transitions of `n_envs` segments of `n_steps` steps, each a graph of `n_nodes` nodes.
+#[derive(Debug, Clone)]
+pub struct RolloutBuffer {
+    /// Environments.
+    pub n_envs: usize,
+    /// Steps per environment.
+    pub n_steps: usize,
+    /// Nodes per graph.
+    pub n_nodes: usize,
+    /// Node features, `N * 6` per transition.
+    pub nodes: Vec<f32>,
+    /// Attention, `N * N` per transition.
+    pub attention: Vec<f32>,
+    /// The unclipped actions sampled.
+    pub actions: Vec<[f32; ACTION_DIM]>,
+    /// Their log-probabilities when sampled.
+    pub log_probs: Vec<f32>,
+    /// Value estimates of the observations.
+    pub values: Vec<f32>,
+    /// Rewards.
+    pub rewards: Vec<f32>,
+    /// The episode ended at the step.
+    pub dones: Vec<bool>,
+    /// The value of the final observation on a truncated step, else zero.
+    pub truncation_values: Vec<f32>,
+    /// Per environment: the value of the observation after its last step.
+    pub next_values: Vec<f32>,
+}
+
+impl RolloutBuffer {
+    /// An empty buffer of the given shape.
+    pub fn new(n_envs: usize, n_steps: usize, n_nodes: usize) -> Self {
+        let len = n_envs * n_steps;
+        Self {
+            n_envs,
+            n_steps,
+            n_nodes,
+            nodes: vec![0.0; len * n_nodes * NODE_FEATURES],
+            attention: vec![0.0; len * n_nodes * n_nodes],
+            actions: vec![[0.0; ACTION_DIM]; len],
+            log_probs: vec![0.0; len],
+            values: vec![0.0; len],
+            rewards: vec![0.0; len],
+            dones: vec![false; len],
+            truncation_values: vec![0.0; len],
+            next_values: vec![0.0; n_envs],
+        }
+    }
+
+    /// Number of transitions.
+    pub fn len(&self) -> usize {
+        self.n_envs * self.n_steps
+    }
+
+    /// Whether the buffer holds no transitions.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Index of step `t` of environment `env`.
+    pub fn index(&self, env: usize, t: usize) -> usize {
+        env * self.n_steps + t
+    }
+
+    /// The observation, the sampled action and what the policy said of it.
+    pub fn record_action(
+        &mut self,
+        i: usize,
+        obs: &GraphObservation,
+        action: [f32; 2],
+        log_prob: f32,
+        value: f32,
+    ) {
+        let (nf, na) = (self.n_nodes * NODE_FEATURES, self.n_nodes * self.n_nodes);
+        obs.write_compact(
+            &mut self.nodes[i * nf..(i + 1) * nf],
+            &mut self.attention[i * na..(i + 1) * na],
+        );
+        self.actions[i] = action;
+        self.log_probs[i] = log_prob;
+        self.values[i] = value;
+    }
+
+    /// What the environment answered.
+    pub fn record_outcome(&mut self, i: usize, reward: f32, done: bool, truncation_value: f32) {
+        self.rewards[i] = reward;
+        self.dones[i] = done;
+        self.truncation_values[i] = truncation_value;
+    }
+
+    /// Node features and attention of the transitions `indices`, for a batch.
+    pub fn gather_graphs(&self, indices: &[usize], nodes: &mut Vec<f32>, attention: &mut Vec<f32>) {
+        let (nf, na) = (self.n_nodes * NODE_FEATURES, self.n_nodes * self.n_nodes);
+        nodes.clear();
+        attention.clear();
+        for &i in indices {
+            nodes.extend_from_slice(&self.nodes[i * nf..(i + 1) * nf]);
+            attention.extend_from_slice(&self.attention[i * na..(i + 1) * na]);
+        }
+    }
+
+    /// GAE advantages and returns (`advantages + values`) of every transition.
+    pub fn advantages_and_returns(&self, gamma: f32, lambda: f32) -> (Vec<f32>, Vec<f32>) {
+        let mut adv = Vec::with_capacity(self.len());
+        for env in 0..self.n_envs {
+            let steps: Vec<GaeStep> = (0..self.n_steps)
+                .map(|t| {
+                    let i = self.index(env, t);
+                    GaeStep {
+                        reward: self.rewards[i],
+                        value: self.values[i],
+                        done: self.dones[i],
+                        truncation_value: self.truncation_values[i],
+                    }
+                })
+                .collect();
+            adv.extend(advantages(&steps, self.next_values[env], gamma, lambda));
+        }
+        let returns = adv.iter().zip(&self.values).map(|(a, v)| a + v).collect();
+        (adv, returns)
+    }
+}
+
+/// `1 - Var(returns - values) / Var(returns)`: how much of the return the
+/// value function explains (SB3's definition; NaN when the returns are constant).
+pub fn explained_variance(values: &[f32], returns: &[f32]) -> f32 {
+    let var = |x: &mut dyn Iterator<Item = f64>, n: f64| {
+        let v: Vec<f64> = x.collect();
+        let mean = v.iter().sum::<f64>() / n;
+        v.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / n
+    };
+    let n = returns.len() as f64;
+    let var_y = var(&mut returns.iter().map(|&r| r as f64), n);
+    if var_y == 0.0 {
+        return f32::NAN;
+    }
+    let var_res = var(&mut returns.iter().zip(values).map(|(&r, &v)| (r - v) as f64), n);
+    (1.0 - var_res / var_y) as f32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn explained_variance_of_perfect_and_useless_values() {
+        let r = [1.0, 2.0, 3.0, 4.0];
+        assert!((explained_variance(&r, &r) - 1.0).abs() < 1e-6);
+        assert!(explained_variance(&[2.5; 4], &r).abs() < 1e-6);
+    }
+
+    #[test]
+    fn segments_are_environment_major() {
+        let mut b = RolloutBuffer::new(2, 3, 3);
+        for env in 0..2 {
+            for t in 0..3 {
+                let i = b.index(env, t);
+                b.record_outcome(i, (10 * env + t) as f32, false, 0.0);
+            }
+        }
+        b.next_values = vec![0.0, 0.0];
+        let (adv, ret) = b.advantages_and_returns(1.0, 1.0);
+        // gamma = lambda = 1, values 0: advantages are reward-to-go within each env.
+        assert_eq!(adv, vec![3.0, 3.0, 2.0, 33.0, 23.0, 12.0]);
+        assert_eq!(ret, adv);
+    }
+}

@@ -1,0 +1,274 @@
+//! The training loop: collect, estimate advantages, update, report, checkpoint.
+//!
+//! A run directory holds everything of a run:
+//! - `config.toml`: the resolved config (every value, defaults included);
+//! - `metrics.csv`: one row per iteration;
+//! - `train.log`: the seed and config at the start, then one line per iteration;
+//! - `checkpoints/latest.safetensors` (and `iter-NNNNN.safetensors` every
+//!   `run.checkpoint_every` iterations): weights, Adam's moments, and the
+//!   trainer's state (iteration, RNG, the environments mid-episode), so that
+//!   `--resume` continues exactly where the checkpoint left off.
+
+use std::collections::VecDeque;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use actor::config::Config;
+use anyhow::{bail, Context};
+use indicatif::{ProgressBar, ProgressStyle};
+use model::checkpoint::Checkpoint;
+use model::ActorCritic;
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
+
+use crate::adam::Adam;
+use crate::metrics::{IterationMetrics, MetricsFile};
+use crate::ppo;
+use crate::rollout::{explained_variance, RolloutBuffer};
+use crate::source::{EpisodeRecord, TransitionSource};
+
+/// Episodes in the moving window of the reported return and success rate.
+pub const EPISODE_WINDOW: usize = 100;
+
+/// Identifies the checkpoint format in its metadata.
+pub const CHECKPOINT_FORMAT: &str = "fam-hgnn-checkpoint-v1";
+
+/// Where a run lives and how far it should go this time.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The run directory.
+    pub run_dir: PathBuf,
+    /// Continue from the run directory's latest checkpoint.
+    pub resume: bool,
+    /// Stop after this iteration even if the config asks for more (a budget;
+    /// `--resume` goes on from there).
+    pub stop_after: Option<usize>,
+    /// Show a progress bar.
+    pub progress: bool,
+}
+
+/// The trainer's state besides the weights and Adam's moments.
+#[derive(Serialize, Deserialize)]
+struct TrainerState {
+    iteration: usize,
+    transitions: u64,
+    episodes: u64,
+    window: VecDeque<EpisodeRecord>,
+    rng: Pcg64Mcg,
+    source: Vec<u8>,
+    adam_step: u64,
+    wall_seconds: f64,
+}
+
+/// Everything that evolves over a run.
+struct Run {
+    config: Config,
+    model: ActorCritic,
+    adam: Adam,
+    state: TrainerState,
+}
+
+impl Run {
+    fn fresh(config: &Config, source: &dyn TransitionSource) -> anyhow::Result<Self> {
+        let model = ActorCritic::new(&config.model)?;
+        let adam = Adam::new(model.params.len(), config.ppo.learning_rate, config.ppo.adam_eps);
+        let state = TrainerState {
+            iteration: 0,
+            transitions: 0,
+            episodes: 0,
+            window: VecDeque::new(),
+            rng: Pcg64Mcg::seed_from_u64(actor::seed::derive(config.run.seed, &[0xB0])),
+            source: source.save_state()?,
+            adam_step: 0,
+            wall_seconds: 0.0,
+        };
+        Ok(Self {
+            config: config.clone(),
+            model,
+            adam,
+            state,
+        })
+    }
+
+    fn save(&mut self, path: &Path, source: &dyn TransitionSource) -> anyhow::Result<()> {
+        self.state.source = source.save_state()?;
+        self.state.adam_step = self.adam.step;
+        let mut ckpt = Checkpoint::default();
+        ckpt.add_params("", &self.model.params)?;
+        ckpt.add_flat("adam.m.", &self.model.params, &self.adam.m);
+        ckpt.add_flat("adam.v.", &self.model.params, &self.adam.v);
+        ckpt.blobs
+            .push(("trainer.state".into(), postcard::to_stdvec(&self.state)?));
+        let meta = &mut ckpt.metadata;
+        meta.insert("format".into(), CHECKPOINT_FORMAT.into());
+        meta.insert("config".into(), self.config.to_toml());
+        meta.insert("iteration".into(), self.state.iteration.to_string());
+        meta.insert("transitions".into(), self.state.transitions.to_string());
+        meta.insert(
+            "layout_hash".into(),
+            format!("{:016x}", self.model.params.layout_hash()),
+        );
+        ckpt.save(path)?;
+        Ok(())
+    }
+
+    fn load(path: &Path, config: &Config, source: &mut dyn TransitionSource) -> anyhow::Result<Self> {
+        let ckpt = Checkpoint::load(path)?;
+        let mut run = Self::fresh(config, source)?;
+        ckpt.load_params("", &run.model.params)
+            .map_err(anyhow::Error::msg)?;
+        run.adam.m = ckpt
+            .flat("adam.m.", &run.model.params)
+            .map_err(anyhow::Error::msg)?;
+        run.adam.v = ckpt
+            .flat("adam.v.", &run.model.params)
+            .map_err(anyhow::Error::msg)?;
+        let blob = ckpt
+            .blob("trainer.state")
+            .context("the checkpoint has no trainer state")?;
+        run.state = postcard::from_bytes(blob).context("the checkpoint's trainer state is unreadable")?;
+        run.adam.step = run.state.adam_step;
+        source.restore_state(&run.state.source)?;
+        Ok(run)
+    }
+}
+
+/// The latest checkpoint of a run directory.
+pub fn latest_checkpoint(run_dir: &Path) -> PathBuf {
+    run_dir.join("checkpoints").join("latest.safetensors")
+}
+
+/// Trains `config` with transitions from `source`, in `opts.run_dir`.
+pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptions) -> anyhow::Result<()> {
+    let dir = &opts.run_dir;
+    std::fs::create_dir_all(dir.join("checkpoints"))
+        .with_context(|| format!("cannot create {}", dir.display()))?;
+    let config_path = dir.join("config.toml");
+    let mut run = if opts.resume {
+        let saved =
+            Config::load(&config_path).with_context(|| format!("cannot resume from {}", dir.display()))?;
+        if saved != *config {
+            bail!(
+                "{} holds another config than the one given; resume with the run's own config",
+                config_path.display()
+            );
+        }
+        Run::load(&latest_checkpoint(dir), config, source)?
+    } else {
+        if latest_checkpoint(dir).exists() {
+            bail!(
+                "{} already holds a run: pass --resume to continue it, or choose another --run-dir",
+                dir.display()
+            );
+        }
+        std::fs::write(&config_path, config.to_toml())?;
+        Run::fresh(config, source)?
+    };
+    let mut metrics = MetricsFile::open(&dir.join("metrics.csv"), run.state.iteration)?;
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("train.log"))?;
+    let header = format!(
+        "{} run: seed {}, from iteration {}, config {}\n{}",
+        if opts.resume { "resumed" } else { "new" },
+        config.run.seed,
+        run.state.iteration,
+        config_path.display(),
+        config.to_toml()
+    );
+    log.write_all(header.as_bytes())?;
+    eprintln!(
+        "learner: run {} (seed {}), from iteration {}",
+        dir.display(),
+        config.run.seed,
+        run.state.iteration
+    );
+
+    let total = config.ppo.iterations;
+    let last = opts.stop_after.map_or(total, |s| s.min(total));
+    let bar = if opts.progress {
+        ProgressBar::new(total as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} it  {msg}  [{elapsed} < {eta}]")
+            .expect("a valid template"),
+    );
+    bar.set_position(run.state.iteration as u64);
+
+    let n_nodes = config.world.obstacles + 2;
+    let mut buffer = RolloutBuffer::new(config.ppo.n_envs, config.ppo.n_steps, n_nodes);
+    while run.state.iteration < last {
+        let started = Instant::now();
+        let collected = source.collect(&run.model, run.state.iteration as u64, &mut buffer)?;
+        let update_start = Instant::now();
+        let (adv, returns) = buffer.advantages_and_returns(config.ppo.gamma, config.ppo.gae_lambda);
+        let stats = ppo::update(
+            &run.model,
+            &mut run.adam,
+            &buffer,
+            &adv,
+            &returns,
+            &config.ppo,
+            &mut run.state.rng,
+        )?;
+        let update_seconds = update_start.elapsed().as_secs_f64();
+
+        let s = &mut run.state;
+        s.iteration += 1;
+        s.transitions += buffer.len() as u64;
+        s.episodes += collected.episodes.len() as u64;
+        for e in collected.episodes {
+            s.window.push_back(e);
+            if s.window.len() > EPISODE_WINDOW {
+                s.window.pop_front();
+            }
+        }
+        let seconds = started.elapsed().as_secs_f64();
+        s.wall_seconds += seconds;
+        let row = IterationMetrics::new(
+            s.iteration,
+            s.transitions,
+            s.episodes,
+            &s.window,
+            &stats,
+            explained_variance(&buffer.values, &returns),
+            collected.seconds,
+            update_seconds,
+            buffer.len() as f64 / seconds,
+            s.wall_seconds,
+        );
+        metrics.append(&row)?;
+        writeln!(log, "{}", row.summary())?;
+        bar.set_position(s.iteration as u64);
+        bar.set_message(format!(
+            "{:.0} tr/s  return {:.1}  success {:.0}%",
+            row.transitions_per_s,
+            row.mean_return,
+            100.0 * row.success_rate
+        ));
+        if !opts.progress {
+            eprintln!("{}", row.summary());
+        }
+
+        let iteration = run.state.iteration;
+        if iteration % config.run.checkpoint_every == 0 || iteration == last {
+            let numbered = dir
+                .join("checkpoints")
+                .join(format!("iter-{iteration:05}.safetensors"));
+            run.save(&numbered, source)?;
+            std::fs::copy(&numbered, dir.join("checkpoints").join("latest.safetensors.tmp"))?;
+            std::fs::rename(
+                dir.join("checkpoints").join("latest.safetensors.tmp"),
+                latest_checkpoint(dir),
+            )?;
+        }
+    }
+    bar.finish();
+    writeln!(log, "stopped after iteration {} of {total}", run.state.iteration)?;
+    Ok(())
+}
