@@ -76,3 +76,53 @@ impl Policy for NetworkPolicy {
         means[0]
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fam::Fam;
+    use crate::world::World;
+
+    #[test]
+    fn a_checkpoint_saved_and_loaded_gives_the_same_actions() {
+        let mut config = Config::default();
+        config.model.init_seed = 17;
+        let model = ActorCritic::new(&config.model).unwrap();
+        // Move the weights off their initial values, so that loading matters.
+        let flat: Vec<f32> = model
+            .params
+            .to_flat()
+            .unwrap()
+            .iter()
+            .map(|w| w * 1.3 + 0.01)
+            .collect();
+        model.params.set_flat(&flat).unwrap();
+        let mut ckpt = Checkpoint::default();
+        ckpt.add_params("", &model.params).unwrap();
+        ckpt.metadata.insert("config".into(), config.to_toml());
+        let dir = std::env::temp_dir().join(format!("netpolicy-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("p.safetensors");
+        ckpt.save(&path).unwrap();
+
+        let (mut loaded, loaded_config) = NetworkPolicy::load(&path).unwrap();
+        assert_eq!(loaded_config, config);
+        let mut original = NetworkPolicy::from_model(model, "original".into());
+        let fam = Fam::new(&config.fam);
+        for n in [3, 7, 12] {
+            let mut wc = config.world.clone();
+            wc.obstacles = n;
+            let mut world = World::new(&wc, &config.reward).unwrap();
+            world.reset(n as u64);
+            let mut obs = GraphObservation::default();
+            for _ in 0..50 {
+                obs.observe(&world, &fam);
+                let a = original.act(&obs);
+                assert_eq!(a, loaded.act(&obs));
+                world.step(a);
+            }
+        }
+        std::fs::remove_dir_all(dir).unwrap();
+        assert!(NetworkPolicy::load(Path::new("/nonexistent.safetensors")).is_err());
+    }
+}

@@ -76,21 +76,31 @@ pub fn plot_runs(run_dirs: &[impl AsRef<Path>], out: &Path) -> anyhow::Result<()
         ("success_rate", "success rate"),
     ]) {
         let b = band(&tables, column)?;
-        if b.x.is_empty() {
-            bail!("the runs have no finite `{column}` yet");
-        }
-        let x_max = b.x.last().copied().unwrap_or(1.0).max(1.0);
+        let x_max = tables[0]
+            .column("transitions")?
+            .last()
+            .copied()
+            .unwrap_or(1.0)
+            .max(1.0);
         let (mut y_min, mut y_max) = (
             b.lo.iter().cloned().fold(f64::MAX, f64::min),
             b.hi.iter().cloned().fold(f64::MIN, f64::max),
         );
+        let empty = if b.x.is_empty() {
+            ", no episode finished yet"
+        } else {
+            ""
+        };
+        if b.x.is_empty() {
+            (y_min, y_max) = (0.0, 1.0);
+        }
         if column == "success_rate" {
             (y_min, y_max) = (0.0, 1.0);
         } else if y_max - y_min < 1e-9 {
             (y_min, y_max) = (y_min - 1.0, y_max + 1.0);
         }
         let mut chart = ChartBuilder::on(area)
-            .caption(format!("{label} ({title})"), ("sans-serif", 18))
+            .caption(format!("{label} ({title}{empty})"), ("sans-serif", 18))
             .margin(12)
             .x_label_area_size(36)
             .y_label_area_size(56)

@@ -1,0 +1,281 @@
+//! `learner` and `actor` as a user runs them: training, resuming, plotting,
+//! evaluating a checkpoint, and the learning test.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn learner(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_learner"))
+        .args(args)
+        .output()
+        .expect("the learner binary runs")
+}
+
+fn actor_bin() -> PathBuf {
+    // The actor binary sits beside the learner's in the same target directory.
+    Path::new(env!("CARGO_BIN_EXE_learner")).with_file_name("actor")
+}
+
+fn ok(out: &Output) -> String {
+    assert!(
+        out.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("learner-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn repo_file(rel: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .join(rel)
+        .to_string_lossy()
+        .into_owned()
+}
+
+/// A config of a few tiny iterations.
+fn tiny_config(dir: &Path) -> String {
+    let path = dir.join("tiny.toml");
+    std::fs::write(
+        &path,
+        "[world]\nobstacles = 4\n[ppo]\nn_envs = 3\nn_steps = 128\nminibatch_size = 96\nepochs = 3\n\
+         target_kl = 0.05\niterations = 3\n[run]\nseed = 5\ncheckpoint_every = 1\n",
+    )
+    .unwrap();
+    path.to_string_lossy().into_owned()
+}
+
+/// metrics.csv without the columns that measure the machine's speed.
+fn metrics_without_timing(dir: &Path) -> Vec<Vec<String>> {
+    let text = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&k| !learner::metrics::TIMING_COLUMNS.contains(&header[k]))
+        .collect();
+    lines
+        .map(|l| {
+            let cells: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&k| cells[k].to_string()).collect()
+        })
+        .collect()
+}
+
+fn checkpoint(dir: &Path, name: &str) -> model::checkpoint::Checkpoint {
+    model::checkpoint::Checkpoint::load(&dir.join("checkpoints").join(name)).unwrap()
+}
+
+#[test]
+fn resuming_after_iteration_k_gives_the_same_iteration_k_plus_one() {
+    let dir = temp_dir("resume");
+    let config = tiny_config(&dir);
+    let straight = dir.join("straight");
+    let resumed = dir.join("resumed");
+    let s = straight.to_str().unwrap();
+    let r = resumed.to_str().unwrap();
+    ok(&learner(&[
+        "train",
+        "--config",
+        &config,
+        "--run-dir",
+        s,
+        "--no-progress",
+        "--stop-after",
+        "2",
+    ]));
+    ok(&learner(&[
+        "train",
+        "--config",
+        &config,
+        "--run-dir",
+        r,
+        "--no-progress",
+        "--stop-after",
+        "1",
+    ]));
+    ok(&learner(&[
+        "train",
+        "--run-dir",
+        r,
+        "--resume",
+        "--no-progress",
+        "--stop-after",
+        "2",
+    ]));
+    let (a, b) = (
+        metrics_without_timing(&straight),
+        metrics_without_timing(&resumed),
+    );
+    assert_eq!(a.len(), 2);
+    assert_eq!(a, b, "metrics differ after the resume");
+    let (ca, cb) = (
+        checkpoint(&straight, "iter-00002.safetensors"),
+        checkpoint(&resumed, "iter-00002.safetensors"),
+    );
+    assert_eq!(ca.tensors, cb.tensors, "weights or Adam moments differ");
+    // Iterations go on from the checkpoint: a third iteration of both agrees too.
+    ok(&learner(&["train", "--run-dir", s, "--resume", "--no-progress"]));
+    ok(&learner(&["train", "--run-dir", r, "--resume", "--no-progress"]));
+    assert_eq!(
+        metrics_without_timing(&straight),
+        metrics_without_timing(&resumed)
+    );
+    assert_eq!(metrics_without_timing(&straight).len(), 3);
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn a_run_directory_is_never_overwritten_and_bad_input_is_named() {
+    let dir = temp_dir("guard");
+    let config = tiny_config(&dir);
+    let run = dir.join("run");
+    let r = run.to_str().unwrap();
+    ok(&learner(&[
+        "train",
+        "--config",
+        &config,
+        "--run-dir",
+        r,
+        "--no-progress",
+        "--stop-after",
+        "1",
+    ]));
+    let again = learner(&["train", "--config", &config, "--run-dir", r, "--no-progress"]);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "[ppo]\nclip_range = -0.2\n").unwrap();
+    let out = learner(&[
+        "train",
+        "--config",
+        bad.to_str().unwrap(),
+        "--run-dir",
+        dir.join("x").to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("ppo.clip_range"));
+    let out = learner(&[
+        "train",
+        "--resume",
+        "--run-dir",
+        dir.join("nothing").to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn a_trained_checkpoint_evaluates_and_plots() {
+    let dir = temp_dir("eval");
+    let config = tiny_config(&dir);
+    let run = dir.join("run");
+    let r = run.to_str().unwrap();
+    ok(&learner(&[
+        "train",
+        "--config",
+        &config,
+        "--run-dir",
+        r,
+        "--no-progress",
+    ]));
+    for name in [
+        "config.toml",
+        "metrics.csv",
+        "train.log",
+        "checkpoints/latest.safetensors",
+    ] {
+        assert!(run.join(name).exists(), "{name} missing");
+    }
+    let log = std::fs::read_to_string(run.join("train.log")).unwrap();
+    assert!(
+        log.contains("seed 5") && log.contains("[ppo]"),
+        "the log starts with the seed and config"
+    );
+    let ckpt = run.join("checkpoints/latest.safetensors");
+    let eval = |seed: &str| {
+        let out = Command::new(actor_bin())
+            .args([
+                "eval",
+                "--policy",
+                ckpt.to_str().unwrap(),
+                "--obstacles",
+                "3,9",
+                "--episodes",
+                "3",
+            ])
+            .args(["--seed", seed, "--json"])
+            .output()
+            .unwrap();
+        let text = ok(&out);
+        serde_json::from_str::<serde_json::Value>(&text).unwrap()
+    };
+    let first = eval("4");
+    assert_eq!(first["rows"].as_array().unwrap().len(), 2);
+    assert_eq!(first, eval("4"), "deterministic actions give the same table");
+    let png = dir.join("curves.png");
+    ok(&learner(&[
+        "plot",
+        "--run-dir",
+        r,
+        r,
+        "--out",
+        png.to_str().unwrap(),
+    ]));
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[1..4], b"PNG");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn bench_update_reports_its_figures() {
+    let out = ok(&learner(&[
+        "bench-update",
+        "--minibatch",
+        "64",
+        "--reps",
+        "2",
+        "--json",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    for key in ["update_ms", "infer_us_b1", "infer_us_b16", "infer_us_b64"] {
+        assert!(v[key].as_f64().unwrap() > 0.0, "{key}");
+    }
+}
+
+/// The learning test: PPO on configs/smoke.toml (fixed seed) must lift the
+/// return well above what the untrained policy gets.
+#[test]
+fn ppo_learns_on_the_smoke_config() {
+    let dir = temp_dir("learn");
+    let run = dir.join("run");
+    let smoke = repo_file("configs/smoke.toml");
+    ok(&learner(&[
+        "train",
+        "--config",
+        &smoke,
+        "--run-dir",
+        run.to_str().unwrap(),
+        "--no-progress",
+    ]));
+    let table = learner::metrics::MetricsTable::read(&run.join("metrics.csv")).unwrap();
+    let ret = table.column("mean_return").unwrap();
+    let success = table.column("success_rate").unwrap();
+    // The untrained policy: the first iterations' episodes (the rows before
+    // any episode ended are NaN).
+    let early: Vec<f64> = ret.iter().copied().filter(|v| v.is_finite()).take(15).collect();
+    let random = early.iter().sum::<f64>() / early.len() as f64;
+    let last = *ret.last().unwrap();
+    assert!(
+        last > random + 15.0,
+        "return {last:.2} is not clearly above the untrained {random:.2}"
+    );
+    assert!(*success.last().unwrap() > 0.1, "success {:?}", success.last());
+    std::fs::remove_dir_all(dir).unwrap();
+}
