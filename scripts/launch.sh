@@ -1,22 +1,101 @@
 #!/usr/bin/env bash
-# The main job. Until the learner lands, that is the APF baseline's
-# size-transfer evaluation (SPEC section 9) on the given config.
+# Trains FAM-HGNN on this machine: one learner and N actor processes that
+# exchange trajectories and weights over iceoryx2 shared memory.
 #
-#   scripts/launch.sh [--config FILE] [--seed S] [--episodes N]
+#   scripts/launch.sh [--config FILE] [--actors N] [--run-dir DIR] [--resume]
+#                     [--no-restart] [--stop-after K]
+#
+#   --config FILE   run config (default configs/paper.toml: the paper's training)
+#   --actors N      actor processes (default: one per core, nproc)
+#   --run-dir DIR   run directory (default runs/<config>-<date>); with --resume, required
+#   --resume        continue the run in --run-dir from its latest checkpoint
+#   --no-restart    leave a crashed actor dead (its environments drop out)
+#   --stop-after K  stop after iteration K (a budget; --resume continues)
+#
+# Ctrl-C stops every process cleanly. The exit status is the learner's.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 config="$root/configs/paper.toml"
-seed=0
-episodes=100
+actors="$(nproc)"
+run_dir=""
+resume=0
+restart=1
+extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --config) config="$2"; shift 2 ;;
-    --seed) seed="$2"; shift 2 ;;
-    --episodes) episodes="$2"; shift 2 ;;
-    -h|--help) sed -n '2,6p' "$0"; exit 0 ;;
+    --actors) actors="$2"; shift 2 ;;
+    --run-dir) run_dir="$2"; shift 2 ;;
+    --resume) resume=1; shift ;;
+    --no-restart) restart=0; shift ;;
+    --stop-after) extra+=(--stop-after "$2"); shift 2 ;;
+    -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
     *) echo "launch.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
   esac
 done
-cargo build --release --quiet --manifest-path "$root/Cargo.toml" -p actor
-exec "$root/target/release/actor" --config "$config" eval --policy apf \
-  --obstacles 3,5,7,9,11,13 --episodes "$episodes" --seed "$seed"
+case "$actors" in ''|*[!0-9]*|0) echo "launch.sh: --actors must be a positive number" >&2; exit 2 ;; esac
+
+# FAM_HGNN_BIN names a folder of already built binaries (the tests use it).
+if [ -z "${FAM_HGNN_BIN:-}" ]; then
+  cargo build --release --quiet --manifest-path "$root/Cargo.toml" -p learner -p actor
+fi
+bin="${FAM_HGNN_BIN:-$root/target/release}"
+
+if [ "$resume" = 1 ]; then
+  [ -n "$run_dir" ] || { echo "launch.sh: --resume needs --run-dir" >&2; exit 2; }
+  config="$run_dir/config.toml"
+  learner_args=(--run-dir "$run_dir" --resume)
+else
+  if [ -z "$run_dir" ]; then
+    run_dir="runs/$(basename "$config" .toml)-$(date +%Y%m%d-%H%M%S)"
+  fi
+  learner_args=(--config "$config" --run-dir "$run_dir")
+fi
+# One run id per launch: every service and node of the run lives under it.
+run_id="launch-$$-$(date +%s)"
+echo "launch.sh: run directory $run_dir (run id $run_id, $actors actors)"
+
+pids=()
+stopping=0
+stop_all() {
+  stopping=1
+  for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
+}
+trap stop_all INT TERM
+
+"$bin/learner" train "${learner_args[@]}" --transport shm --run-id "$run_id" --actors "$actors" \
+  --no-progress "${extra[@]}" &
+learner=$!
+pids+=("$learner")
+
+# Each actor runs in a loop that restarts it after a crash, while the learner lives.
+for ((k = 0; k < actors; k++)); do
+  (
+    trap 'kill -TERM "$child" 2>/dev/null; wait "$child"; exit 0' TERM INT
+    while :; do
+      "$bin/actor" --config "$config" run --run "$run_id" --actor-id "$k" --actors "$actors" &
+      child=$!
+      status=0
+      wait "$child" || status=$?
+      if [ "$status" = 0 ] || [ "$restart" = 0 ] || ! kill -0 "$learner" 2>/dev/null; then
+        exit "$status"
+      fi
+      echo "launch.sh: actor $k exited with status $status; restarting it" >&2
+      sleep 0.5
+    done
+  ) &
+  pids+=("$!")
+done
+
+status=0
+wait "$learner" || status=$?
+if [ "$stopping" = 1 ] && [ "$status" = 0 ]; then status=130; fi
+# The actors leave on the learner's finish signal, or on noticing it is gone.
+for p in "${pids[@]:1}"; do
+  for _ in $(seq 50); do kill -0 "$p" 2>/dev/null || break; sleep 0.1; done
+  kill -TERM "$p" 2>/dev/null || true
+  wait "$p" 2>/dev/null || true
+done
+"$bin/actor" cleanup >/dev/null 2>&1 || true
+echo "launch.sh: learner exited with status $status; run directory $run_dir"
+exit "$status"

@@ -8,8 +8,10 @@
 
 #![deny(missing_docs)]
 
+pub mod actor_process;
 pub mod apf;
 pub mod bench;
+pub mod collector;
 pub mod config;
 pub mod eval;
 pub mod fam;
@@ -20,4 +22,5 @@ pub mod observation;
 pub mod policy;
 pub mod render;
 pub mod seed;
+pub mod transport;
 pub mod world;

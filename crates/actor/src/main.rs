@@ -68,6 +68,27 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Runs one actor process of a run: steps its share of the environments
+    /// with the learner's weights and sends the transitions over shared memory.
+    Run {
+        /// The run id (the learner's `--run-id`): prefix of every service.
+        #[arg(long)]
+        run: String,
+        /// This actor's index, `0..actors`.
+        #[arg(long)]
+        actor_id: usize,
+        /// Actor processes in the run.
+        #[arg(long)]
+        actors: usize,
+        /// Seconds to wait for a learner that has not appeared yet.
+        #[arg(long, default_value_t = 30.0)]
+        startup_timeout: f64,
+        /// Claim another payload layout version (a test hook for the mismatch check).
+        #[arg(long, hide = true)]
+        layout_version: Option<u32>,
+    },
+    /// Removes what dead processes left in shared memory (any run).
+    Cleanup,
     /// Draws one episode as an SVG.
     Render {
         /// `apf`, or the path of a trained checkpoint.
@@ -87,6 +108,7 @@ enum Command {
 
 fn main() {
     model::configure_threads();
+    actor::transport::quiet_logging();
     if let Err(err) = run(Cli::parse()) {
         eprintln!("error: {err:#}");
         std::process::exit(1);
@@ -162,6 +184,29 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     r.obstacles, r.env_steps_per_s, r.env_fam_steps_per_s
                 );
             }
+        }
+        Command::Run {
+            run,
+            actor_id,
+            actors,
+            startup_timeout,
+            layout_version,
+        } => {
+            actor::actor_process::check_run_id(&run)?;
+            let opts = actor::actor_process::ActorOptions {
+                run,
+                actor_id,
+                actors,
+                startup_timeout: std::time::Duration::from_secs_f64(startup_timeout.max(0.0)),
+                layout_version: layout_version.unwrap_or(shm_types::LAYOUT_VERSION),
+            };
+            eprintln!("actor run: config {config_name}");
+            let r = actor::actor_process::run_actor(&config, &opts);
+            actor::actor_process::in_actor(r, &opts)?;
+        }
+        Command::Cleanup => {
+            let removed = actor::transport::cleanup_dead_nodes()?;
+            eprintln!("actor cleanup: removed the resources of {removed} dead processes");
         }
         Command::Render {
             policy,

@@ -16,5 +16,6 @@ pub mod metrics;
 pub mod plot;
 pub mod ppo;
 pub mod rollout;
+pub mod shm_source;
 pub mod source;
 pub mod train;

@@ -16,6 +16,12 @@ struct Cli {
     command: Command,
 }
 
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Transport {
+    Local,
+    Shm,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Trains a policy, stepping the worlds in this process.
@@ -35,6 +41,20 @@ enum Command {
         /// Print one line per iteration instead of a progress bar.
         #[arg(long)]
         no_progress: bool,
+        /// Where transitions come from: `local` (worlds stepped in this
+        /// process) or `shm` (actor processes over iceoryx2).
+        #[arg(long, default_value = "local")]
+        transport: Transport,
+        /// With `--transport shm`: the run id, prefix of every service.
+        #[arg(long)]
+        run_id: Option<String>,
+        /// With `--transport shm`: the number of actor processes.
+        #[arg(long, default_value_t = 1)]
+        actors: usize,
+        /// With `--transport shm`: seconds after which a dead actor's
+        /// environments are left out of the iteration.
+        #[arg(long, default_value_t = 5.0)]
+        absent_after: f64,
     },
     /// Draws return and success rate against transitions (mean and spread over runs).
     Plot {
@@ -64,6 +84,7 @@ enum Command {
 
 fn main() {
     model::configure_threads();
+    actor::transport::quiet_logging();
     if let Err(err) = run(Cli::parse()) {
         eprintln!("error: {err:#}");
         std::process::exit(1);
@@ -78,6 +99,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             resume,
             stop_after,
             no_progress,
+            transport,
+            run_id,
+            actors,
+            absent_after,
         } => {
             let (config, run_dir) = match (config, run_dir, resume) {
                 (_, None, true) => anyhow::bail!("--resume needs the --run-dir of the run to continue"),
@@ -94,14 +119,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
                 (None, _, false) => anyhow::bail!("--config is required for a new run"),
             };
-            let mut source = LocalSource::new(&config)?;
             let opts = RunOptions {
                 run_dir,
                 resume,
                 stop_after,
                 progress: !no_progress,
             };
-            train(&config, &mut source, &opts)
+            match transport {
+                Transport::Local => train(&config, &mut LocalSource::new(&config)?, &opts),
+                Transport::Shm => {
+                    let run_id = run_id.context("--transport shm needs --run-id")?;
+                    let absent = std::time::Duration::from_secs_f64(absent_after.max(0.0));
+                    let mut source = learner::shm_source::ShmSource::new(&config, &run_id, actors, absent)?;
+                    eprintln!("learner: run id {run_id}, {actors} actor processes");
+                    train(&config, &mut source, &opts)
+                }
+            }
         }
         Command::Plot { run_dirs, out } => {
             let out = out.unwrap_or_else(|| run_dirs[0].join("curves.png"));

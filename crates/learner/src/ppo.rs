@@ -48,7 +48,7 @@ pub fn update(
     cfg: &PpoConfig,
     rng: &mut Pcg64Mcg,
 ) -> anyhow::Result<UpdateStats> {
-    let mut indices: Vec<usize> = (0..buffer.len()).collect();
+    let mut indices = buffer.active_indices();
     let mut params = model.params.to_flat()?;
     let (mut nodes, mut attention) = (Vec::new(), Vec::new());
     let mut sums = UpdateStats::default();

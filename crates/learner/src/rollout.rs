@@ -33,6 +33,11 @@ pub struct RolloutBuffer {
     pub truncation_values: Vec<f32>,
     /// Per environment: the value of the observation after its last step.
     pub next_values: Vec<f32>,
+    /// [`shm_types::flags`] of each transition (set by transports).
+    pub flags: Vec<u32>,
+    /// Per environment: whether its segment holds transitions this iteration
+    /// (a transport may lose an environment whose actor died).
+    pub active: Vec<bool>,
 }
 
 impl RolloutBuffer {
@@ -52,7 +57,40 @@ impl RolloutBuffer {
             dones: vec![false; len],
             truncation_values: vec![0.0; len],
             next_values: vec![0.0; n_envs],
+            flags: vec![0; len],
+            active: vec![true; n_envs],
         }
+    }
+
+    /// Indices of the transitions of the active environments.
+    pub fn active_indices(&self) -> Vec<usize> {
+        (0..self.n_envs)
+            .filter(|&e| self.active[e])
+            .flat_map(|e| e * self.n_steps..(e + 1) * self.n_steps)
+            .collect()
+    }
+
+    /// One transition as it arrived in shared memory.
+    pub fn record_transition(&mut self, i: usize, t: &shm_types::Transition) {
+        let n = self.n_nodes;
+        let (nf, na) = (n * NODE_FEATURES, n * n);
+        for (dst, src) in self.nodes[i * nf..(i + 1) * nf]
+            .chunks_exact_mut(NODE_FEATURES)
+            .zip(&t.nodes)
+        {
+            dst.copy_from_slice(src);
+        }
+        for (dst, src) in self.attention[i * na..(i + 1) * na]
+            .chunks_exact_mut(n)
+            .zip(&t.attention)
+        {
+            dst.copy_from_slice(&src[..n]);
+        }
+        self.actions[i] = t.action;
+        self.log_probs[i] = t.log_prob;
+        self.values[i] = t.value;
+        self.flags[i] = t.flags;
+        self.record_outcome(i, t.reward, t.done(), t.truncation_value);
     }
 
     /// Number of transitions.

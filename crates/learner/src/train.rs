@@ -220,7 +220,8 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
 
         let s = &mut run.state;
         s.iteration += 1;
-        s.transitions += buffer.len() as u64;
+        let active = buffer.active_indices();
+        s.transitions += active.len() as u64;
         s.episodes += collected.episodes.len() as u64;
         for e in collected.episodes {
             s.window.push_back(e);
@@ -236,10 +237,13 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
             s.episodes,
             &s.window,
             &stats,
-            explained_variance(&buffer.values, &returns),
+            explained_variance(
+                &active.iter().map(|&i| buffer.values[i]).collect::<Vec<_>>(),
+                &active.iter().map(|&i| returns[i]).collect::<Vec<_>>(),
+            ),
             collected.seconds,
             update_seconds,
-            buffer.len() as f64 / seconds,
+            active.len() as f64 / seconds,
             s.wall_seconds,
         );
         metrics.append(&row)?;
@@ -253,6 +257,14 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         ));
         if !opts.progress {
             eprintln!("{}", row.summary());
+        }
+        if collected.stale_dropped > 0 || !collected.missing_envs.is_empty() {
+            let note = format!(
+                "iteration {}: dropped {} stale chunks; environments without transitions: {:?}",
+                row.iteration, collected.stale_dropped, collected.missing_envs
+            );
+            writeln!(log, "{note}")?;
+            eprintln!("{note}");
         }
 
         let iteration = run.state.iteration;
@@ -269,6 +281,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         }
     }
     bar.finish();
+    source.finish()?;
     writeln!(log, "stopped after iteration {} of {total}", run.state.iteration)?;
     Ok(())
 }

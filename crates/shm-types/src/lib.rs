@@ -123,6 +123,36 @@ pub struct TrajectoryChunk {
     pub transitions: [Transition; CHUNK_CAPACITY],
 }
 
+/// Largest number of policy parameters a [`WeightsMessage`] carries.
+pub const MAX_PARAMS: usize = 1 << 16;
+
+/// The [`WeightsMessage::version`] that ends a run: actors exit cleanly.
+pub const FINISHED_VERSION: u64 = u64::MAX;
+
+/// The policy's parameters, flat, as the learner publishes them after an update.
+#[derive(Debug, ZeroCopySend)]
+#[type_name("fam_hgnn::WeightsMessage@v1")]
+#[repr(C)]
+pub struct WeightsMessage {
+    /// Must equal [`LAYOUT_VERSION`].
+    pub layout_version: u32,
+    /// Number of valid entries of `params`.
+    pub len: u32,
+    /// The policy version: 0 for the initial weights, +1 per update.
+    pub version: u64,
+    /// Hash of the parameters' names and shapes: actors refuse other layouts.
+    pub param_layout_hash: u64,
+    /// The flat parameters, in the model's order.
+    pub params: [f32; MAX_PARAMS],
+}
+
+impl WeightsMessage {
+    /// The valid parameters.
+    pub fn valid(&self) -> &[f32] {
+        &self.params[..(self.len as usize).min(MAX_PARAMS)]
+    }
+}
+
 impl TrajectoryChunk {
     /// The valid transitions.
     pub fn valid(&self) -> &[Transition] {
@@ -170,6 +200,8 @@ const _: () = {
     assert!(size_of::<TrajectoryChunk>() == 40 + CHUNK_CAPACITY * 1760);
     assert!(align_of::<TrajectoryChunk>() == 8);
     assert!(MAX_NODES == 18);
+    assert!(size_of::<WeightsMessage>() == 24 + 4 * MAX_PARAMS);
+    assert!(align_of::<WeightsMessage>() == 8);
 };
 
 #[cfg(test)]
@@ -188,6 +220,7 @@ mod tests {
             type_name_of::<Transition>(),
             type_name_of::<ChunkHeader>(),
             type_name_of::<TrajectoryChunk>(),
+            type_name_of::<WeightsMessage>(),
         ] {
             assert!(name.ends_with(&suffix), "{name} lacks {suffix}");
         }

@@ -1,0 +1,272 @@
+//! Acting in a group of environments with a policy network: the rollout
+//! step shared by the learner's in-process source and the actor process, so
+//! that both make the very same transitions from the same seed.
+//!
+//! Each step: one batched forward pass over the group's current graphs,
+//! then, environment by environment, a Gaussian sample (noise from the
+//! group's RNG, in environment order), the world step, and on a time-limit
+//! truncation the value of the final observation.
+
+use anyhow::Context;
+use model::{gaussian_sample, ActorCritic, GraphBatch};
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use rand_pcg::Pcg64Mcg;
+use serde::{Deserialize, Serialize};
+use shm_types::NODE_FEATURES;
+
+use crate::config::Config;
+use crate::fam::Fam;
+use crate::observation::GraphObservation;
+use crate::world::{EndCause, World, WorldState};
+
+/// How one episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// Undiscounted return.
+    pub episode_return: f32,
+    /// Reached without a collision.
+    pub success: bool,
+    /// Steps.
+    pub length: u32,
+}
+
+/// What one environment did in one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepRecord {
+    /// The unclipped action sampled.
+    pub action: [f32; 2],
+    /// Its log-probability.
+    pub log_prob: f32,
+    /// The value of the observation the action was taken in.
+    pub value: f32,
+    /// The reward.
+    pub reward: f32,
+    /// The episode ended by termination.
+    pub terminated: bool,
+    /// The episode ended by the time limit.
+    pub truncated: bool,
+    /// The robot is in some obstacle's collision range after the step.
+    pub collided_now: bool,
+    /// On a truncation, the value of the final observation; else zero.
+    pub truncation_value: f32,
+    /// The episode that ended here, if one did.
+    pub episode: Option<(EpisodeRecord, EndCause)>,
+}
+
+/// Where a collector's transitions go.
+pub trait TransitionSink {
+    /// Environment `env` (index within the group) took `step` in `obs`.
+    fn record(&mut self, env: usize, obs: &GraphObservation, step: &StepRecord) -> anyhow::Result<()>;
+}
+
+struct Env {
+    world: World,
+    obs: GraphObservation,
+    global_index: usize,
+    episodes: u64,
+}
+
+/// The saved state of a [`Collector`]: worlds mid-episode and the RNG.
+#[derive(Serialize, Deserialize)]
+struct CollectorState {
+    worlds: Vec<WorldState>,
+    episodes: Vec<u64>,
+    rng: Pcg64Mcg,
+}
+
+/// A group of environments acting under one policy.
+pub struct Collector {
+    envs: Vec<Env>,
+    fam: Fam,
+    rng: Pcg64Mcg,
+    seed: u64,
+    nodes: Vec<f32>,
+    attention: Vec<f32>,
+}
+
+/// Seed of episode `episode` of environment `env` (its index in the run) in a run seeded `seed`.
+pub fn env_episode_seed(seed: u64, env: usize, episode: u64) -> u64 {
+    crate::seed::derive(seed, &[0xE0, env as u64, episode])
+}
+
+/// The environments `[first, first + count)` of `total` split over `actors`:
+/// actor `k` gets a contiguous block, the first `total % actors` one more.
+pub fn env_share(total: usize, actors: usize, k: usize) -> std::ops::Range<usize> {
+    let (base, extra) = (total / actors, total % actors);
+    let start = k * base + k.min(extra);
+    start..start + base + usize::from(k < extra)
+}
+
+impl Collector {
+    /// The environments `envs` of the run (global indices), each at the start
+    /// of its first episode; `stream` names the group's sampling RNG.
+    pub fn new(config: &Config, envs: std::ops::Range<usize>, stream: u64) -> anyhow::Result<Self> {
+        let fam = Fam::new(&config.fam);
+        let seed = config.run.seed;
+        let mut group = Vec::new();
+        for e in envs {
+            let mut world = World::new(&config.world, &config.reward)?;
+            world.reset(env_episode_seed(seed, e, 0));
+            let mut obs = GraphObservation::default();
+            obs.observe(&world, &fam);
+            group.push(Env {
+                world,
+                obs,
+                global_index: e,
+                episodes: 0,
+            });
+        }
+        Ok(Self {
+            envs: group,
+            fam,
+            rng: Pcg64Mcg::seed_from_u64(crate::seed::derive(seed, &[0xA0, stream])),
+            seed,
+            nodes: Vec::new(),
+            attention: Vec::new(),
+        })
+    }
+
+    /// Number of environments.
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+
+    /// Whether the group is empty.
+    pub fn is_empty(&self) -> bool {
+        self.envs.is_empty()
+    }
+
+    /// Global index of environment `env` of the group.
+    pub fn global_index(&self, env: usize) -> usize {
+        self.envs[env].global_index
+    }
+
+    /// The current graphs of every environment, as one batch.
+    fn current_batch(&mut self) -> anyhow::Result<GraphBatch> {
+        let n = self.envs[0].obs.n_nodes();
+        let (nf, na) = (n * NODE_FEATURES, n * n);
+        self.nodes.resize(self.envs.len() * nf, 0.0);
+        self.attention.resize(self.envs.len() * na, 0.0);
+        for (k, env) in self.envs.iter().enumerate() {
+            env.obs.write_compact(
+                &mut self.nodes[k * nf..(k + 1) * nf],
+                &mut self.attention[k * na..(k + 1) * na],
+            );
+        }
+        Ok(GraphBatch::from_slices(&self.nodes, &self.attention, n)?)
+    }
+
+    /// One step of every environment under `policy`, each reported to `sink`.
+    pub fn step(&mut self, policy: &ActorCritic, sink: &mut dyn TransitionSink) -> anyhow::Result<()> {
+        let log_std = policy.log_std_values()?;
+        let log_std = [log_std[0], log_std[1]];
+        let (means, values) = policy.act(&self.current_batch()?)?;
+        for (e, env) in self.envs.iter_mut().enumerate() {
+            let noise = [
+                StandardNormal.sample(&mut self.rng),
+                StandardNormal.sample(&mut self.rng),
+            ];
+            let (action, log_prob) = gaussian_sample(means[e], log_std, noise);
+            let before = env.obs.clone();
+            let step = env.world.step(action);
+            env.obs.observe(&env.world, &self.fam);
+            let truncation_value = if step.truncated {
+                policy.act(&single(&env.obs)?)?.1[0]
+            } else {
+                0.0
+            };
+            let episode = step.info.cause.map(|cause| {
+                let record = EpisodeRecord {
+                    episode_return: env.world.episode_return(),
+                    success: step.info.success,
+                    length: env.world.steps(),
+                };
+                (record, cause)
+            });
+            let record = StepRecord {
+                action,
+                log_prob,
+                value: values[e],
+                reward: step.reward,
+                terminated: step.terminated,
+                truncated: step.truncated,
+                collided_now: step.info.collided_now,
+                truncation_value,
+                episode,
+            };
+            sink.record(e, &before, &record)?;
+            if episode.is_some() {
+                env.episodes += 1;
+                env.world
+                    .reset(env_episode_seed(self.seed, env.global_index, env.episodes));
+                env.obs.observe(&env.world, &self.fam);
+            }
+        }
+        Ok(())
+    }
+
+    /// The values of every environment's current observation (the GAE
+    /// bootstrap at the end of a segment).
+    pub fn values(&mut self, policy: &ActorCritic) -> anyhow::Result<Vec<f32>> {
+        Ok(policy.act(&self.current_batch()?)?.1)
+    }
+
+    /// The group's state, for a checkpoint.
+    pub fn save_state(&self) -> anyhow::Result<Vec<u8>> {
+        let state = CollectorState {
+            worlds: self.envs.iter().map(|e| e.world.state()).collect(),
+            episodes: self.envs.iter().map(|e| e.episodes).collect(),
+            rng: self.rng.clone(),
+        };
+        Ok(postcard::to_stdvec(&state)?)
+    }
+
+    /// Continues from a saved state.
+    pub fn restore_state(&mut self, bytes: &[u8]) -> anyhow::Result<()> {
+        let state: CollectorState =
+            postcard::from_bytes(bytes).context("the saved environment state is unreadable")?;
+        anyhow::ensure!(
+            state.worlds.len() == self.envs.len(),
+            "the saved state holds {} environments, the config asks for {}",
+            state.worlds.len(),
+            self.envs.len()
+        );
+        for ((env, world), episodes) in self.envs.iter_mut().zip(&state.worlds).zip(&state.episodes) {
+            env.world.restore(world)?;
+            env.episodes = *episodes;
+            env.obs.observe(&env.world, &self.fam);
+        }
+        self.rng = state.rng;
+        Ok(())
+    }
+}
+
+fn single(obs: &GraphObservation) -> anyhow::Result<GraphBatch> {
+    let n = obs.n_nodes();
+    let (mut nodes, mut att) = (vec![0.0; n * NODE_FEATURES], vec![0.0; n * n]);
+    obs.write_compact(&mut nodes, &mut att);
+    Ok(GraphBatch::from_slices(&nodes, &att, n)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shares_cover_every_environment_once() {
+        for total in 1..12 {
+            for actors in 1..=total {
+                let mut next = 0;
+                for k in 0..actors {
+                    let r = env_share(total, actors, k);
+                    assert_eq!(r.start, next);
+                    assert!(!r.is_empty());
+                    next = r.end;
+                }
+                assert_eq!(next, total);
+            }
+        }
+        assert_eq!(env_share(4, 2, 1), 2..4);
+    }
+}

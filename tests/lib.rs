@@ -1,0 +1,111 @@
+//! Helpers of the end-to-end tests: where the binaries are, unique run ids,
+//! temporary folders, and waiting with a deadline.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus};
+use std::time::{Duration, Instant};
+
+/// The folder of the `actor` and `learner` binaries of this build.
+pub fn bin_dir() -> PathBuf {
+    // target/<profile>/deps/transport-<hash> -> target/<profile>
+    let exe = std::env::current_exe().expect("the test binary's path");
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>")
+        .to_path_buf();
+    for b in ["actor", "learner"] {
+        assert!(
+            dir.join(b).exists(),
+            "{} is not built: run the tests with `cargo test --workspace`",
+            dir.join(b).display()
+        );
+    }
+    dir
+}
+
+/// The repository root.
+pub fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// A run id no other test (or run) uses.
+pub fn run_id(test: &str) -> String {
+    format!("e2e-{test}-{}", std::process::id())
+}
+
+/// A fresh temporary folder.
+pub fn temp_dir(test: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("fam-hgnn-{}", run_id(test)));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// `actor` or `learner` as a command.
+pub fn command(bin: &str) -> Command {
+    Command::new(bin_dir().join(bin))
+}
+
+/// Waits for a child at most `limit`; kills it and panics past that.
+pub fn wait_for(child: &mut Child, limit: Duration, what: &str) -> ExitStatus {
+    let start = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{what} did not exit within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Waits until `cond` holds, at most `limit`.
+pub fn wait_until(limit: Duration, what: &str, mut cond: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !cond() {
+        assert!(start.elapsed() < limit, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Rows of a run's metrics.csv without the timing columns.
+pub fn metrics(run_dir: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap_or_default();
+    text.lines()
+        .skip(1)
+        .map(|l| l.split(',').take(14).collect::<Vec<_>>().join(","))
+        .collect()
+}
+
+/// Asserts that no node of the run is left in shared memory.
+pub fn assert_run_gone(run: &str, actors: usize) {
+    let _ = actor::transport::cleanup_dead_nodes();
+    let mut roles = vec!["learner".to_string()];
+    roles.extend((0..actors).map(|k| format!("actor-{k}")));
+    for role in roles {
+        let state = actor::transport::liveness(run, &role).unwrap();
+        assert_eq!(
+            state,
+            actor::transport::Liveness::Absent,
+            "{role} of run {run} is still in shared memory"
+        );
+    }
+}
+
+/// A small config: `iterations` iterations of `n_envs x n_steps`.
+pub fn small_config(dir: &Path, n_envs: usize, n_steps: usize, iterations: usize) -> PathBuf {
+    let path = dir.join("small.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "[world]\nobstacles = 4\n[ppo]\nn_envs = {n_envs}\nn_steps = {n_steps}\nminibatch_size = 256\n\
+             epochs = 2\ntarget_kl = 0.05\niterations = {iterations}\n[run]\nseed = 3\ncheckpoint_every = 1\n"
+        ),
+    )
+    .unwrap();
+    path
+}
