@@ -81,19 +81,12 @@ pub fn metrics(run_dir: &Path) -> Vec<String> {
         .collect()
 }
 
-/// Asserts that no node of the run is left in shared memory.
-pub fn assert_run_gone(run: &str, actors: usize) {
-    let _ = actor::transport::cleanup_dead_nodes();
-    let mut roles = vec!["learner".to_string()];
-    roles.extend((0..actors).map(|k| format!("actor-{k}")));
-    for role in roles {
-        let state = actor::transport::liveness(run, &role).unwrap();
-        assert_eq!(
-            state,
-            actor::transport::Liveness::Absent,
-            "{role} of run {run} is still in shared memory"
-        );
-    }
+/// Asserts that nothing of the run is left in shared memory: no node, alive
+/// or dead (this check cleans nothing up itself).
+pub fn assert_run_gone(run: &str) {
+    actor::transport::quiet_logging();
+    let left = actor::transport::run_nodes(run).unwrap();
+    assert!(left.is_empty(), "run {run} left nodes behind: {left:?}");
 }
 
 /// A small config: `iterations` iterations of `n_envs x n_steps`.

@@ -51,14 +51,7 @@ fn launch_sh_runs_the_smoke_config_with_two_actors() {
     let out = std::process::Command::new("bash")
         .arg(root().join("scripts/launch.sh"))
         .args(["--config", root().join("configs/smoke.toml").to_str().unwrap()])
-        .args([
-            "--actors",
-            "2",
-            "--run-dir",
-            run_dir.to_str().unwrap(),
-            "--stop-after",
-            "3",
-        ])
+        .args(["--actors", "2", "--run-dir", run_dir.to_str().unwrap()])
         .env("FAM_HGNN_BIN", bin_dir())
         .output()
         .unwrap();
@@ -68,8 +61,20 @@ fn launch_sh_runs_the_smoke_config_with_two_actors() {
         String::from_utf8_lossy(&out.stdout).contains(run_dir.to_str().unwrap()),
         "it names the run directory"
     );
-    assert_eq!(metrics(&run_dir).len(), 3);
+    let smoke = actor::config::Config::load(&root().join("configs/smoke.toml")).unwrap();
+    assert_eq!(
+        metrics(&run_dir).len(),
+        smoke.ppo.iterations,
+        "every iteration ran"
+    );
     assert!(err.contains("actor 1: the learner finished the run"), "{err}");
+    assert_run_gone(&launched_run_id(&String::from_utf8_lossy(&out.stdout)));
+}
+
+/// The run id launch.sh printed.
+fn launched_run_id(stdout: &str) -> String {
+    let start = stdout.find("(run id ").expect("launch.sh prints its run id") + "(run id ".len();
+    stdout[start..].split(',').next().unwrap().to_string()
 }
 
 #[test]
@@ -97,7 +102,7 @@ fn one_actor_gives_exactly_the_metrics_of_the_in_process_source() {
     assert!(wait_for(&mut actor, Duration::from_secs(10), "the actor").success());
     assert_eq!(metrics(&local), metrics(&shm));
     assert_eq!(metrics(&shm).len(), 3);
-    assert_run_gone(&run, 1);
+    assert_run_gone(&run);
 }
 
 #[test]
@@ -116,7 +121,7 @@ fn a_killed_actor_is_restarted_and_the_run_completes() {
             run_dir.to_str().unwrap(),
         ])
         .env("FAM_HGNN_BIN", bin_dir())
-        .stdout(Stdio::null())
+        .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
@@ -177,7 +182,7 @@ fn a_killed_learner_makes_every_actor_exit_within_two_seconds() {
         err.contains("learner of run") && err.contains("this actor stops"),
         "{err}"
     );
-    assert_run_gone(&run, 2);
+    assert_run_gone(&run);
 }
 
 #[test]
@@ -209,7 +214,10 @@ fn an_actor_of_another_layout_version_is_refused() {
         err.contains("v99") && err.contains(&format!("v{}", 1)),
         "both versions are named: {err}"
     );
-    learner.kill().unwrap();
-    learner.wait().unwrap();
-    assert_run_gone(&run, 1);
+    // A clean stop: SIGTERM reaches the learner's WaitSet as a termination request.
+    let _ = std::process::Command::new("kill")
+        .args(["-TERM", &learner.id().to_string()])
+        .status();
+    wait_for(&mut learner, Duration::from_secs(5), "the learner after SIGTERM");
+    assert_run_gone(&run);
 }

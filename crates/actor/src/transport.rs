@@ -216,6 +216,27 @@ pub fn liveness(run: &str, role: &str) -> anyhow::Result<Liveness> {
     Ok(state)
 }
 
+/// The nodes of a run and their liveness, touching nothing.
+pub fn run_nodes(run: &str) -> anyhow::Result<Vec<(String, Liveness)>> {
+    let prefix = format!("fam-hgnn/{run}/");
+    let mut found = Vec::new();
+    Node::<Ipc>::list(iceoryx2::config::Config::global_config(), |node| {
+        let (details, state) = match &node {
+            NodeState::Alive(view) => (view.details().clone(), Liveness::Alive),
+            NodeState::Dead(view) => (view.details().clone(), Liveness::Dead),
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => (None, Liveness::Absent),
+        };
+        if let Some(d) = details {
+            if d.name().as_str().starts_with(&prefix) {
+                found.push((d.name().as_str().to_string(), state));
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow::anyhow!("cannot list the iceoryx2 nodes: {e:?}"))?;
+    Ok(found)
+}
+
 /// Removes the stale resources of every dead node (of any run).
 pub fn cleanup_dead_nodes() -> anyhow::Result<usize> {
     let mut removed = 0;

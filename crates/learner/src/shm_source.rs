@@ -153,8 +153,10 @@ impl TransitionSource for ShmSource {
         let mut done_envs = vec![false; self.n_envs];
         let mut missing = vec![false; self.n_envs];
         let mut stale = 0usize;
-        // When each actor was last seen alive (or the collection started).
+        // When each actor was last seen alive (or the collection started),
+        // and whether its absence has been reported.
         let mut last_alive = vec![Instant::now(); self.sizing.actors];
+        let mut reported = vec![false; self.sizing.actors];
         let guard = self
             .waitset
             .attach_notification(&self.chunk_ready)
@@ -216,9 +218,23 @@ impl TransitionSource for ShmSource {
                     if share.clone().all(|e| done_envs[e] || missing[e]) {
                         continue;
                     }
-                    if transport::liveness(&self.run, &format!("actor-{k}"))? == Liveness::Alive {
+                    let state = transport::liveness(&self.run, &format!("actor-{k}"))?;
+                    if state == Liveness::Alive {
                         *seen = Instant::now();
-                    } else if seen.elapsed() > self.absent_after {
+                        reported[k] = false;
+                        continue;
+                    }
+                    if !reported[k] {
+                        reported[k] = true;
+                        eprintln!(
+                            "learner: actor {k} of run {} is {} (last seen {} ms ago); waiting up to {:?} for it",
+                            self.run,
+                            if state == Liveness::Dead { "dead, its resources cleaned" } else { "absent" },
+                            seen.elapsed().as_millis(),
+                            self.absent_after
+                        );
+                    }
+                    if seen.elapsed() > self.absent_after {
                         eprintln!(
                             "learner: actor {k} of run {} is gone; iteration {} goes on without environments {share:?}",
                             self.run,
