@@ -46,7 +46,7 @@ fn main() -> anyhow::Result<()> {
     let ret = Tensor::from_vec((0..mb).map(|i| (i % 11) as f32).collect(), mb, &dev)?;
     let mut adam = Adam::new(model.params.len(), 3e-4, 1e-5);
     let mut params = model.params.to_flat()?;
-    let mut t = [0.0f64; 5];
+    let mut t = [0.0f64; 6];
     for _ in 0..reps {
         let s0 = Instant::now();
         let gnn = model.gnn.forward(&batch)?;
@@ -68,6 +68,10 @@ fn main() -> anyhow::Result<()> {
         t[2] += (s3 - s2).as_secs_f64();
         t[3] += (s4 - s3).as_secs_f64();
         t[4] += (s4 - s1).as_secs_f64();
+        let s5 = Instant::now();
+        let g = model.gnn.forward(&batch)?.sum_all()?.backward()?;
+        std::hint::black_box(g);
+        t[5] += s5.elapsed().as_secs_f64();
     }
     let ms = |x: f64| 1e3 * x / reps as f64;
     println!("minibatch {mb}, {reps} reps, mean ms:");
@@ -76,5 +80,6 @@ fn main() -> anyhow::Result<()> {
     println!("  backward                      {:8.2}", ms(t[2]));
     println!("  grads, clip, Adam, write back {:8.2}", ms(t[3]));
     println!("  step (all but the first line) {:8.2}", ms(t[4]));
+    println!("  graph network forward+backward{:8.2}", ms(t[5]));
     Ok(())
 }

@@ -195,6 +195,7 @@ pub struct FamHgnn {
     pub layers: Vec<GraphLayer>,
     activation: Activation,
     kind: ModelKind,
+    fused: crate::fused::FusedGnn,
 }
 
 impl FamHgnn {
@@ -206,10 +207,12 @@ impl FamHgnn {
             layers.push(GraphLayer::new(params, &format!("gnn.{l}"), rng, inp, out)?);
             inp = out;
         }
+        let fused = crate::fused::FusedGnn::new(&cfg.gnn_sizes, cfg.activation);
         Ok(Self {
             layers,
             activation: cfg.activation,
             kind: cfg.kind,
+            fused,
         })
     }
 
@@ -251,8 +254,28 @@ impl FamHgnn {
         )
     }
 
-    /// Embedding and readout.
+    /// Embedding and readout: the fused op ([`crate::fused`]), one pass
+    /// over the batch with a hand-written backward.
     pub fn forward(&self, batch: &GraphBatch) -> Result<Tensor> {
+        let (b, n_nodes, _) = batch.nodes.dims3()?;
+        let attention = match self.kind {
+            ModelKind::FamHgnn => batch.attention.clone(),
+            ModelKind::Hgnn => all_ones_attention(b, n_nodes)?,
+        };
+        let mut parts = Vec::new();
+        for layer in &self.layers {
+            for d in layer.msg.iter().chain(&layer.self_loop) {
+                parts.push(d.w.flatten_all()?);
+                parts.push(d.b.clone());
+            }
+        }
+        let params = Tensor::cat(&parts, 0)?;
+        self.fused.apply(&params, &batch.nodes, &attention)
+    }
+
+    /// Embedding and readout op by op in candle: the reference the fused op
+    /// is tested against.
+    pub fn forward_unfused(&self, batch: &GraphBatch) -> Result<Tensor> {
         self.readout(&self.embed(batch)?)
     }
 

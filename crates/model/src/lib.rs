@@ -14,6 +14,7 @@ pub mod batch;
 pub mod checkpoint;
 pub mod config;
 pub mod fam_hgnn;
+pub mod fused;
 pub mod ops;
 pub mod params;
 

@@ -338,3 +338,61 @@ fn the_parameter_layout_is_fixed_by_the_config() {
     // 2 layers x (7 + 3) weights and biases, 2 x 2 head layers, log_std.
     assert_eq!(a.params.iter().count(), 2 * 10 * 2 + 2 * 2 * 2 + 1);
 }
+
+#[test]
+fn the_fused_network_equals_the_op_by_op_one_in_value_and_gradient() {
+    for (activation, sizes) in [
+        (crate::Activation::Relu, vec![10, 8]),
+        (crate::Activation::Tanh, vec![5, 7, 4]),
+    ] {
+        let cfg = ModelConfig {
+            activation,
+            gnn_sizes: sizes,
+            init_seed: 11,
+            ..ModelConfig::default()
+        };
+        let model = ActorCritic::new(&cfg).unwrap();
+        let flat: Vec<f32> = model
+            .params
+            .to_flat()
+            .unwrap()
+            .iter()
+            .enumerate()
+            .map(|(i, w)| w + 0.02 * ((i % 7) as f32 - 3.0))
+            .collect();
+        model.params.set_flat(&flat).unwrap();
+        for n_obs in [1, 4, 7] {
+            // 11 graphs: one whole group of eight lanes and a partial one.
+            let scenes: Vec<_> = (0..11).map(|s| scene(n_obs, s + 3)).collect();
+            let batch = batch_of(&scenes);
+            let fused = model.gnn.forward(&batch).unwrap();
+            let reference = model.gnn.forward_unfused(&batch).unwrap();
+            let (a, b) = (
+                fused.to_vec2::<f32>().unwrap(),
+                reference.to_vec2::<f32>().unwrap(),
+            );
+            for (ra, rb) in a.iter().zip(&b) {
+                for (x, y) in ra.iter().zip(rb) {
+                    assert!((x - y).abs() < 1e-5, "{activation:?} {n_obs}: {x} vs {y}");
+                }
+            }
+            // Gradients of a weighted sum of the readout.
+            let w: Vec<f32> = (0..a.len() * a[0].len())
+                .map(|i| ((i % 5) as f32 - 2.0) * 0.3)
+                .collect();
+            let w = Tensor::from_vec(w, fused.shape(), &candle_core::Device::Cpu).unwrap();
+            let grads_of = |out: &Tensor| {
+                let loss = (out * &w).unwrap().sum_all().unwrap();
+                model.params.flat_grads(&loss.backward().unwrap()).unwrap()
+            };
+            let (ga, gb) = (grads_of(&fused), grads_of(&reference));
+            let scale = gb.iter().fold(0.0f32, |m, g| m.max(g.abs())).max(1.0);
+            for (i, (x, y)) in ga.iter().zip(&gb).enumerate() {
+                assert!(
+                    (x - y).abs() < 1e-4 * scale,
+                    "{activation:?} {n_obs} obstacles, d/dp[{i}]: {x} vs {y}"
+                );
+            }
+        }
+    }
+}

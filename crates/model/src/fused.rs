@@ -1,0 +1,667 @@
+//! The whole graph network (every layer and the Eq. 19 readout) as one candle
+//! custom op with a hand-written backward.
+//!
+//! candle's op-by-op autograd spends three to four times the forward pass on
+//! the backward of this small network (many tiny ops, each allocating, and
+//! gradients of the constant attention). Here the network runs graph group by
+//! graph group, eight graphs side by side in the lanes of `[f32; 8]`, so that
+//! every multiply-add is a vector operation over the batch. The backward
+//! recomputes a group's forward pass and walks it back; only the parameters
+//! get a gradient (the node features and the attention are inputs).
+//!
+//! The arithmetic is the one of [`crate::fam_hgnn`] (the dense per-node-type
+//! form) and is tested against it, value for value and gradient for gradient.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use shm_types::NODE_FEATURES;
+
+use crate::config::Activation;
+
+const LANES: usize = 8;
+type L = [f32; LANES];
+const ZERO: L = [0.0; LANES];
+
+/// Offsets of one layer's parameters in the flat vector (the `ParamSet`
+/// order: message weight and bias of edge types 0..7, then self-loop weight
+/// and bias of node types 0..3).
+#[derive(Debug, Clone, Copy)]
+struct LayerShape {
+    inp: usize,
+    out: usize,
+    offset: usize,
+}
+
+impl LayerShape {
+    fn w_msg(&self, c: usize) -> usize {
+        self.offset + c * (self.out * self.inp + self.out)
+    }
+    fn b_msg(&self, c: usize) -> usize {
+        self.w_msg(c) + self.out * self.inp
+    }
+    fn w_self(&self, p: usize) -> usize {
+        self.w_msg(7 + p)
+    }
+    fn b_self(&self, p: usize) -> usize {
+        self.b_msg(7 + p)
+    }
+    fn len(&self) -> usize {
+        10 * (self.out * self.inp + self.out)
+    }
+}
+
+/// The fused graph network: `(params, nodes [B, N, 6], attention [B, N, N]) -> [B, 5F]`.
+#[derive(Debug, Clone)]
+pub struct FusedGnn {
+    layers: Vec<LayerShape>,
+    activation: Activation,
+    /// The forward pass's groups, kept for the backward of the same call
+    /// (each application gets its own op, hence its own cache).
+    cache: std::sync::Arc<std::sync::Mutex<Option<Vec<Group>>>>,
+}
+
+impl FusedGnn {
+    /// The op for layers of the given output sizes.
+    pub fn new(sizes: &[usize], activation: Activation) -> Self {
+        let mut layers = Vec::new();
+        let (mut inp, mut offset) = (NODE_FEATURES, 0);
+        for &out in sizes {
+            let l = LayerShape { inp, out, offset };
+            offset += l.len();
+            layers.push(l);
+            inp = out;
+        }
+        Self {
+            layers,
+            activation,
+            cache: Default::default(),
+        }
+    }
+
+    /// Number of parameters the op expects.
+    pub fn param_count(&self) -> usize {
+        self.layers.iter().map(LayerShape::len).sum()
+    }
+
+    /// Applies the op.
+    pub fn apply(&self, params: &Tensor, nodes: &Tensor, attention: &Tensor) -> Result<Tensor> {
+        let op = Self {
+            cache: Default::default(),
+            ..self.clone()
+        };
+        params
+            .contiguous()?
+            .apply_op3(&nodes.contiguous()?, &attention.contiguous()?, op)
+    }
+
+    fn last_out(&self) -> usize {
+        self.layers.last().map_or(NODE_FEATURES, |l| l.out)
+    }
+}
+
+/// `d += a * b`, lane by lane. Through a local copy, so that the compiler
+/// sees a register-sized value and vectorises it (in place, it may not).
+#[inline(always)]
+fn fma_lanes(d: &mut L, a: &L, b: &L) {
+    let mut t = *d;
+    for l in 0..LANES {
+        t[l] += a[l] * b[l];
+    }
+    *d = t;
+}
+
+/// `d += a * b` with a scalar `a`.
+#[inline(always)]
+fn fma_scalar(d: &mut L, a: f32, b: &L) {
+    let mut t = *d;
+    for l in 0..LANES {
+        t[l] += a * b[l];
+    }
+    *d = t;
+}
+
+/// `acc[j] += sum_i w[j * inp + i] * x[i]` for `j < out`.
+#[inline(always)]
+fn matvec_acc(acc: &mut [L], w: &[f32], x: &[L], inp: usize, scale: Option<&L>) {
+    for (j, a) in acc.iter_mut().enumerate() {
+        let row = &w[j * inp..(j + 1) * inp];
+        let mut s = ZERO;
+        for (wi, xi) in row.iter().zip(x) {
+            for l in 0..LANES {
+                s[l] += wi * xi[l];
+            }
+        }
+        match scale {
+            Some(y) => (0..LANES).for_each(|l| a[l] += y[l] * s[l]),
+            None => (0..LANES).for_each(|l| a[l] += s[l]),
+        }
+    }
+}
+
+/// `dx[i] += sum_j w[j * inp + i] * dy[j]` and `dw[j * inp + i] += dy[j] * x[i]`.
+#[inline(always)]
+fn matvec_back(dy: &[L], w: &[f32], x: &[L], inp: usize, dx: Option<&mut [L]>, dw: &mut [L]) {
+    for (j, g) in dy.iter().enumerate() {
+        let dwr = &mut dw[j * inp..(j + 1) * inp];
+        for (d, xi) in dwr.iter_mut().zip(x) {
+            fma_lanes(d, g, xi);
+        }
+    }
+    if let Some(dx) = dx {
+        for (j, g) in dy.iter().enumerate() {
+            let row = &w[j * inp..(j + 1) * inp];
+            for (d, &wi) in dx.iter_mut().zip(row) {
+                fma_scalar(d, wi, g);
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn add_bias(acc: &mut [L], b: &[f32], scale: Option<&L>) {
+    for (a, &bj) in acc.iter_mut().zip(b) {
+        match scale {
+            Some(y) => (0..LANES).for_each(|l| a[l] += y[l] * bj),
+            None => (0..LANES).for_each(|l| a[l] += bj),
+        }
+    }
+}
+
+/// One group of up to eight graphs: inputs and every intermediate a backward needs.
+#[derive(Debug)]
+struct Group {
+    n: usize,
+    /// `y[src * n + dst]`.
+    y: Vec<L>,
+    /// Layer inputs: `h[layer][node * f + k]`, and the last layer's output.
+    h: Vec<Vec<L>>,
+    /// Pre-activations per layer.
+    pre: Vec<Vec<L>>,
+    /// Per layer: aggregated obstacle features at each node, `[node * inp + k]`.
+    agg: Vec<Vec<L>>,
+    /// `sum_o y(o -> u)` for each node.
+    ysum: Vec<L>,
+}
+
+impl FusedGnn {
+    fn activate(&self, x: f32) -> f32 {
+        match self.activation {
+            Activation::Relu => x.max(0.0),
+            Activation::Tanh => crate::ops::tanh_approx(x),
+        }
+    }
+
+    fn activate_grad(&self, pre: f32, out: f32) -> f32 {
+        match self.activation {
+            Activation::Relu => {
+                if pre > 0.0 {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            Activation::Tanh => 1.0 - out * out,
+        }
+    }
+
+    /// [`FusedGnn::forward_group`], compiled for AVX2 where the CPU has it
+    /// (the lane loops then run eight wide); the arithmetic, and so every
+    /// result, is the same on either path.
+    fn forward_group_fast(
+        &self,
+        p: &[f32],
+        nodes: &[f32],
+        att: &[f32],
+        b: usize,
+        n: usize,
+        first: usize,
+    ) -> Group {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            return unsafe { self.forward_group_avx2(p, nodes, att, b, n, first) };
+        }
+        self.forward_group(p, nodes, att, b, n, first)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn forward_group_avx2(
+        &self,
+        p: &[f32],
+        nodes: &[f32],
+        att: &[f32],
+        b: usize,
+        n: usize,
+        first: usize,
+    ) -> Group {
+        self.forward_group(p, nodes, att, b, n, first)
+    }
+
+    /// [`FusedGnn::backward_group`], compiled for AVX2 where the CPU has it.
+    fn backward_group_fast(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [L]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            return unsafe { self.backward_group_avx2(p, g, dr, dp) };
+        }
+        self.backward_group(p, g, dr, dp)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn backward_group_avx2(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [L]) {
+        self.backward_group(p, g, dr, dp)
+    }
+
+    /// Loads graphs `first..first + 8` (zero-padded past `b`) and runs the forward pass.
+    #[inline(always)]
+    fn forward_group(
+        &self,
+        p: &[f32],
+        nodes: &[f32],
+        att: &[f32],
+        b: usize,
+        n: usize,
+        first: usize,
+    ) -> Group {
+        let nf = n * NODE_FEATURES;
+        let mut h0 = vec![ZERO; nf];
+        let mut y = vec![ZERO; n * n];
+        for l in 0..LANES {
+            let g = first + l;
+            if g >= b {
+                break;
+            }
+            for (k, v) in nodes[g * nf..(g + 1) * nf].iter().enumerate() {
+                h0[k][l] = *v;
+            }
+            for (k, v) in att[g * n * n..(g + 1) * n * n].iter().enumerate() {
+                y[k][l] = *v;
+            }
+        }
+        let n_obs = n - 2;
+        let mut ysum = vec![ZERO; n];
+        for (u, s) in ysum.iter_mut().enumerate() {
+            for o in 0..n_obs {
+                let w = &y[(o + 2) * n + u];
+                (0..LANES).for_each(|l| s[l] += w[l]);
+            }
+        }
+        let mut group = Group {
+            n,
+            y,
+            h: vec![h0],
+            pre: Vec::new(),
+            agg: Vec::new(),
+            ysum,
+        };
+        for shape in &self.layers {
+            let (inp, out) = (shape.inp, shape.out);
+            let h = group.h.last().expect("the input");
+            let y = &group.y;
+            // Obstacle features summed at every node, weighted by attention.
+            let mut agg = vec![ZERO; n * inp];
+            for o in 0..n_obs {
+                let src = &h[(o + 2) * inp..(o + 3) * inp];
+                for u in 0..n {
+                    let w = y[(o + 2) * n + u];
+                    if u == o + 2 {
+                        continue;
+                    }
+                    let dst = &mut agg[u * inp..(u + 1) * inp];
+                    for (d, s) in dst.iter_mut().zip(src) {
+                        fma_lanes(d, &w, s);
+                    }
+                }
+            }
+            let mut pre = vec![ZERO; n * out];
+            let node = |v: usize| &h[v * inp..(v + 1) * inp];
+            {
+                let (r, rest) = pre.split_at_mut(out);
+                let (t, obs) = rest.split_at_mut(out);
+                // robot: target (type 1, weight y(t->r)), obstacles (3), self (0)
+                let y10 = y[n];
+                matvec_acc(r, &p[shape.w_msg(1)..], node(1), inp, Some(&y10));
+                add_bias(r, &p[shape.b_msg(1)..shape.b_msg(1) + out], Some(&y10));
+                matvec_acc(r, &p[shape.w_msg(3)..], &agg[..inp], inp, None);
+                add_bias(r, &p[shape.b_msg(3)..shape.b_msg(3) + out], Some(&group.ysum[0]));
+                matvec_acc(r, &p[shape.w_self(0)..], node(0), inp, None);
+                add_bias(r, &p[shape.b_self(0)..shape.b_self(0) + out], None);
+                // target: robot (0, y(r->t)), obstacles (5), self (1)
+                let y01 = y[1];
+                matvec_acc(t, &p[shape.w_msg(0)..], node(0), inp, Some(&y01));
+                add_bias(t, &p[shape.b_msg(0)..shape.b_msg(0) + out], Some(&y01));
+                matvec_acc(t, &p[shape.w_msg(5)..], &agg[inp..2 * inp], inp, None);
+                add_bias(t, &p[shape.b_msg(5)..shape.b_msg(5) + out], Some(&group.ysum[1]));
+                matvec_acc(t, &p[shape.w_self(1)..], node(1), inp, None);
+                add_bias(t, &p[shape.b_self(1)..shape.b_self(1) + out], None);
+                // obstacles: robot (2) and target (4) messages computed once
+                let mut s2 = vec![ZERO; out];
+                matvec_acc(&mut s2, &p[shape.w_msg(2)..], node(0), inp, None);
+                add_bias(&mut s2, &p[shape.b_msg(2)..shape.b_msg(2) + out], None);
+                let mut s4 = vec![ZERO; out];
+                matvec_acc(&mut s4, &p[shape.w_msg(4)..], node(1), inp, None);
+                add_bias(&mut s4, &p[shape.b_msg(4)..shape.b_msg(4) + out], None);
+                for u in 0..n_obs {
+                    let o = &mut obs[u * out..(u + 1) * out];
+                    let (y0u, y1u) = (y[u + 2], y[n + u + 2]);
+                    for (oj, (a, b)) in o.iter_mut().zip(s2.iter().zip(&s4)) {
+                        fma_lanes(oj, &y0u, a);
+                        fma_lanes(oj, &y1u, b);
+                    }
+                    matvec_acc(
+                        o,
+                        &p[shape.w_msg(6)..],
+                        &agg[(u + 2) * inp..(u + 3) * inp],
+                        inp,
+                        None,
+                    );
+                    add_bias(
+                        o,
+                        &p[shape.b_msg(6)..shape.b_msg(6) + out],
+                        Some(&group.ysum[u + 2]),
+                    );
+                    matvec_acc(o, &p[shape.w_self(2)..], node(u + 2), inp, None);
+                    add_bias(o, &p[shape.b_self(2)..shape.b_self(2) + out], None);
+                }
+            }
+            let next: Vec<L> = pre.iter().map(|x| x.map(|v| self.activate(v))).collect();
+            group.agg.push(agg);
+            group.pre.push(pre);
+            group.h.push(next);
+        }
+        group
+    }
+
+    /// The readout of a group: `[lane][5F]`, and the arg-extrema per feature.
+    fn readout(&self, g: &Group) -> (Vec<L>, Vec<[usize; LANES]>, Vec<[usize; LANES]>) {
+        let f = self.last_out();
+        let (n, n_obs) = (g.n, g.n - 2);
+        let h = g.h.last().expect("the output");
+        let mut out = vec![ZERO; 5 * f];
+        let (mut amax, mut amin) = (vec![[0usize; LANES]; f], vec![[0usize; LANES]; f]);
+        out[..f].copy_from_slice(&h[..f]);
+        out[f..2 * f].copy_from_slice(&h[f..2 * f]);
+        let _ = n;
+        for k in 0..f {
+            for l in 0..LANES {
+                let (mut sum, mut imax, mut imin) = (0.0f32, 0, 0);
+                for o in 0..n_obs {
+                    let v = h[(o + 2) * f + k][l];
+                    sum += v;
+                    if v > h[(imax + 2) * f + k][l] {
+                        imax = o;
+                    }
+                    if v < h[(imin + 2) * f + k][l] {
+                        imin = o;
+                    }
+                }
+                out[2 * f + k][l] = sum / n_obs as f32;
+                out[3 * f + k][l] = h[(imax + 2) * f + k][l];
+                out[4 * f + k][l] = h[(imin + 2) * f + k][l];
+                amax[k][l] = imax;
+                amin[k][l] = imin;
+            }
+        }
+        (out, amax, amin)
+    }
+
+    /// Accumulates the parameter gradients of one group into `dp` (lanes).
+    #[inline(always)]
+    fn backward_group(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [L]) {
+        let f = self.last_out();
+        let (n, n_obs) = (g.n, g.n - 2);
+        let (_, amax, amin) = self.readout(g);
+        // Readout back to the last embeddings.
+        let mut dh = vec![ZERO; n * f];
+        dh[..2 * f].copy_from_slice(&dr[..2 * f]);
+        for k in 0..f {
+            for l in 0..LANES {
+                let mean = dr[2 * f + k][l] / n_obs as f32;
+                for o in 0..n_obs {
+                    dh[(o + 2) * f + k][l] += mean;
+                }
+                dh[(amax[k][l] + 2) * f + k][l] += dr[3 * f + k][l];
+                dh[(amin[k][l] + 2) * f + k][l] += dr[4 * f + k][l];
+            }
+        }
+        let y = &g.y;
+        for (li, shape) in self.layers.iter().enumerate().rev() {
+            let (inp, out) = (shape.inp, shape.out);
+            let (h, pre, next, agg) = (&g.h[li], &g.pre[li], &g.h[li + 1], &g.agg[li]);
+            // Through the activation.
+            let mut dpre = vec![ZERO; n * out];
+            for i in 0..n * out {
+                for l in 0..LANES {
+                    dpre[i][l] = dh[i][l] * self.activate_grad(pre[i][l], next[i][l]);
+                }
+            }
+            let mut dh_in = vec![ZERO; n * inp];
+            let mut dagg = vec![ZERO; n * inp];
+            let node = |v: usize| &h[v * inp..(v + 1) * inp];
+            let scaled = |d: &[L], s: &L| -> Vec<L> {
+                d.iter().map(|x| std::array::from_fn(|l| x[l] * s[l])).collect()
+            };
+            let bias_grad = |dp: &mut [L], at: usize, d: &[L], s: Option<&L>| {
+                let s = s.copied().unwrap_or([1.0; LANES]);
+                for (acc, x) in dp[at..at + d.len()].iter_mut().zip(d) {
+                    fma_lanes(acc, x, &s);
+                }
+            };
+            // robot
+            let dr_ = &dpre[..out];
+            let d1 = scaled(dr_, &y[n]);
+            matvec_back(
+                &d1,
+                &p[shape.w_msg(1)..],
+                node(1),
+                inp,
+                Some(&mut dh_in[inp..2 * inp]),
+                &mut dp[shape.w_msg(1)..],
+            );
+            bias_grad(dp, shape.b_msg(1), &d1, None);
+            matvec_back(
+                dr_,
+                &p[shape.w_msg(3)..],
+                &agg[..inp],
+                inp,
+                Some(&mut dagg[..inp]),
+                &mut dp[shape.w_msg(3)..],
+            );
+            bias_grad(dp, shape.b_msg(3), dr_, Some(&g.ysum[0]));
+            matvec_back(
+                dr_,
+                &p[shape.w_self(0)..],
+                node(0),
+                inp,
+                Some(&mut dh_in[..inp]),
+                &mut dp[shape.w_self(0)..],
+            );
+            bias_grad(dp, shape.b_self(0), dr_, None);
+            // target
+            let dt = &dpre[out..2 * out];
+            let d0 = scaled(dt, &y[1]);
+            matvec_back(
+                &d0,
+                &p[shape.w_msg(0)..],
+                node(0),
+                inp,
+                Some(&mut dh_in[..inp]),
+                &mut dp[shape.w_msg(0)..],
+            );
+            bias_grad(dp, shape.b_msg(0), &d0, None);
+            matvec_back(
+                dt,
+                &p[shape.w_msg(5)..],
+                &agg[inp..2 * inp],
+                inp,
+                Some(&mut dagg[inp..2 * inp]),
+                &mut dp[shape.w_msg(5)..],
+            );
+            bias_grad(dp, shape.b_msg(5), dt, Some(&g.ysum[1]));
+            matvec_back(
+                dt,
+                &p[shape.w_self(1)..],
+                node(1),
+                inp,
+                Some(&mut dh_in[inp..2 * inp]),
+                &mut dp[shape.w_self(1)..],
+            );
+            bias_grad(dp, shape.b_self(1), dt, None);
+            // obstacles
+            let (mut ds2, mut ds4) = (vec![ZERO; out], vec![ZERO; out]);
+            for u in 0..n_obs {
+                let du = &dpre[(u + 2) * out..(u + 3) * out];
+                let (y0u, y1u) = (y[u + 2], y[n + u + 2]);
+                for (j, d) in du.iter().enumerate() {
+                    fma_lanes(&mut ds2[j], &y0u, d);
+                    fma_lanes(&mut ds4[j], &y1u, d);
+                }
+                matvec_back(
+                    du,
+                    &p[shape.w_msg(6)..],
+                    &agg[(u + 2) * inp..(u + 3) * inp],
+                    inp,
+                    Some(&mut dagg[(u + 2) * inp..(u + 3) * inp]),
+                    &mut dp[shape.w_msg(6)..],
+                );
+                bias_grad(dp, shape.b_msg(6), du, Some(&g.ysum[u + 2]));
+                matvec_back(
+                    du,
+                    &p[shape.w_self(2)..],
+                    node(u + 2),
+                    inp,
+                    Some(&mut dh_in[(u + 2) * inp..(u + 3) * inp]),
+                    &mut dp[shape.w_self(2)..],
+                );
+                bias_grad(dp, shape.b_self(2), du, None);
+            }
+            matvec_back(
+                &ds2,
+                &p[shape.w_msg(2)..],
+                node(0),
+                inp,
+                Some(&mut dh_in[..inp]),
+                &mut dp[shape.w_msg(2)..],
+            );
+            bias_grad(dp, shape.b_msg(2), &ds2, None);
+            matvec_back(
+                &ds4,
+                &p[shape.w_msg(4)..],
+                node(1),
+                inp,
+                Some(&mut dh_in[inp..2 * inp]),
+                &mut dp[shape.w_msg(4)..],
+            );
+            bias_grad(dp, shape.b_msg(4), &ds4, None);
+            // The aggregation back to the obstacles' inputs.
+            for o in 0..n_obs {
+                for u in 0..n {
+                    if u == o + 2 {
+                        continue;
+                    }
+                    let w = y[(o + 2) * n + u];
+                    let (src, dst) = (&dagg[u * inp..(u + 1) * inp], (o + 2) * inp);
+                    for (d, s) in dh_in[dst..dst + inp].iter_mut().zip(src) {
+                        fma_lanes(d, &w, s);
+                    }
+                }
+            }
+            dh = dh_in;
+        }
+    }
+}
+
+fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
+    let data = match s {
+        CpuStorage::F32(v) => v.as_slice(),
+        _ => candle_core::bail!("fused-gnn: only f32 is supported"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("fused-gnn: inputs must be contiguous"),
+    }
+}
+
+impl CustomOp3 for FusedGnn {
+    fn name(&self) -> &'static str {
+        "fused-gnn"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (p, nodes, att) = (f32_slice(s1, l1)?, f32_slice(s2, l2)?, f32_slice(s3, l3)?);
+        let (b, n, _) = l2.shape().dims3()?;
+        if p.len() != self.param_count() || n < 3 || l3.shape().dims3()? != (b, n, n) {
+            candle_core::bail!(
+                "fused-gnn: {} parameters for {}, graphs {:?}, attention {:?}",
+                p.len(),
+                self.param_count(),
+                l2.dims(),
+                l3.dims()
+            );
+        }
+        let width = 5 * self.last_out();
+        let mut out = vec![0.0f32; b * width];
+        let mut groups = Vec::with_capacity(b.div_ceil(LANES));
+        for first in (0..b).step_by(LANES) {
+            let g = self.forward_group_fast(p, nodes, att, b, n, first);
+            let (r, _, _) = self.readout(&g);
+            for l in 0..LANES.min(b - first) {
+                for (k, v) in r.iter().enumerate() {
+                    out[(first + l) * width + k] = v[l];
+                }
+            }
+            groups.push(g);
+        }
+        *self.cache.lock().expect("the cache lock") = Some(groups);
+        Ok((CpuStorage::F32(out), Shape::from((b, width))))
+    }
+
+    fn bwd(
+        &self,
+        params: &Tensor,
+        nodes: &Tensor,
+        att: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let p = params.to_vec1::<f32>()?;
+        let (b, n, _) = nodes.dims3()?;
+        let nodes_v = nodes.flatten_all()?.to_vec1::<f32>()?;
+        let att_v = att.flatten_all()?.to_vec1::<f32>()?;
+        let gr = grad.flatten_all()?.to_vec1::<f32>()?;
+        let width = 5 * self.last_out();
+        let mut dp = vec![ZERO; p.len()];
+        let cached = self.cache.lock().expect("the cache lock").take();
+        let mut cached = cached
+            .filter(|c| c.len() == b.div_ceil(LANES))
+            .map(Vec::into_iter);
+        for first in (0..b).step_by(LANES) {
+            let g = match cached.as_mut().and_then(Iterator::next) {
+                Some(g) => g,
+                None => self.forward_group_fast(&p, &nodes_v, &att_v, b, n, first),
+            };
+            let mut dr = vec![ZERO; width];
+            for l in 0..LANES.min(b - first) {
+                for (k, d) in dr.iter_mut().enumerate() {
+                    d[l] = gr[(first + l) * width + k];
+                }
+            }
+            self.backward_group_fast(&p, &g, &dr, &mut dp);
+        }
+        let flat: Vec<f32> = dp.iter().map(|x| x.iter().sum()).collect();
+        Ok((
+            Some(Tensor::from_vec(flat, p.len(), params.device())?),
+            None,
+            None,
+        ))
+    }
+}
