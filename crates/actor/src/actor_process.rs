@@ -11,7 +11,6 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use iceoryx2::prelude::*;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
-use iceoryx2::waitset::WaitSetRunResult;
 use model::ActorCritic;
 use shm_types::{flags, ChunkHeader, TrajectoryChunk, Transition, CHUNK_CAPACITY, LAYOUT_VERSION};
 
@@ -242,21 +241,7 @@ pub fn run_actor(config: &Config, opts: &ActorOptions) -> anyhow::Result<ActorEx
             if newest.is_some() {
                 break;
             }
-            let result = waitset
-                .wait_and_process_once_with_timeout(
-                    |id| {
-                        if id.has_event_from(&guard) {
-                            let _ = listener.try_wait(|_| {});
-                        }
-                        CallbackProgression::Continue
-                    },
-                    WAIT_SLICE,
-                )
-                .map_err(debug)?;
-            if matches!(
-                result,
-                WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
-            ) {
+            if !transport::wait_slice(&waitset, &guard, &listener)? {
                 return Ok(ActorExit::Terminated);
             }
             check_learner(run, &mut learner_seen, started, opts.startup_timeout)?;

@@ -170,6 +170,32 @@ pub fn event(
         .map_err(|e| anyhow::anyhow!("cannot open the {what} event of run {run}: {e:?}"))
 }
 
+/// Waits at most one [`WAIT_SLICE`] on `waitset` for events of `listener`
+/// (attached as `guard`), consuming them so that the WaitSet does not spin.
+/// Returns `false` on a termination request (SIGTERM, Ctrl-C).
+pub fn wait_slice(
+    waitset: &WaitSet<Ipc>,
+    guard: &iceoryx2::waitset::WaitSetGuard<'_, '_, Ipc>,
+    listener: &iceoryx2::port::listener::Listener<Ipc>,
+) -> anyhow::Result<bool> {
+    let result = waitset
+        .wait_and_process_once_with_timeout(
+            |id| {
+                if id.has_event_from(guard) {
+                    let _ = listener.try_wait(|_| {});
+                }
+                CallbackProgression::Continue
+            },
+            WAIT_SLICE,
+        )
+        .map_err(|e| anyhow::anyhow!("iceoryx2 WaitSet: {e:?}"))?;
+    Ok(!matches!(
+        result,
+        iceoryx2::waitset::WaitSetRunResult::TerminationRequest
+            | iceoryx2::waitset::WaitSetRunResult::Interrupt
+    ))
+}
+
 /// Whether a node of this run is alive, dead, or absent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Liveness {

@@ -19,7 +19,6 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
-use iceoryx2::waitset::WaitSetRunResult;
 use model::ActorCritic;
 use serde::{Deserialize, Serialize};
 use shm_types::{flags, TrajectoryChunk, WeightsMessage, CHUNK_CAPACITY, LAYOUT_VERSION, MAX_PARAMS};
@@ -163,22 +162,7 @@ impl TransitionSource for ShmSource {
             .map_err(debug)?;
         let mut last_check = Instant::now();
         while (0..self.n_envs).any(|e| !done_envs[e] && !missing[e]) {
-            let result = self
-                .waitset
-                .wait_and_process_once_with_timeout(
-                    |id| {
-                        if id.has_event_from(&guard) {
-                            let _ = self.chunk_ready.try_wait(|_| {});
-                        }
-                        CallbackProgression::Continue
-                    },
-                    WAIT_SLICE,
-                )
-                .map_err(debug)?;
-            if matches!(
-                result,
-                WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
-            ) {
+            if !transport::wait_slice(&self.waitset, &guard, &self.chunk_ready)? {
                 bail!("interrupted while waiting for the actors");
             }
             while let Some(sample) = self.chunks.receive().map_err(debug)? {

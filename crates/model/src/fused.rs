@@ -139,20 +139,41 @@ fn matvec_acc(acc: &mut [L], w: &[f32], x: &[L], inp: usize, scale: Option<&L>) 
 
 /// `dx[i] += sum_j w[j * inp + i] * dy[j]` and `dw[j * inp + i] += dy[j] * x[i]`.
 #[inline(always)]
-fn matvec_back(dy: &[L], w: &[f32], x: &[L], inp: usize, dx: Option<&mut [L]>, dw: &mut [L]) {
+fn matvec_back(dy: &[L], w: &[f32], x: &[L], inp: usize, dx: &mut [L], dw: &mut [L]) {
     for (j, g) in dy.iter().enumerate() {
         let dwr = &mut dw[j * inp..(j + 1) * inp];
         for (d, xi) in dwr.iter_mut().zip(x) {
             fma_lanes(d, g, xi);
         }
     }
-    if let Some(dx) = dx {
-        for (j, g) in dy.iter().enumerate() {
-            let row = &w[j * inp..(j + 1) * inp];
-            for (d, &wi) in dx.iter_mut().zip(row) {
-                fma_scalar(d, wi, g);
-            }
+    for (j, g) in dy.iter().enumerate() {
+        let row = &w[j * inp..(j + 1) * inp];
+        for (d, &wi) in dx.iter_mut().zip(row) {
+            fma_scalar(d, wi, g);
         }
+    }
+}
+
+/// Back through `y = W x + s b` for the layer weight at `w` (its bias right
+/// after it): accumulates the weight's and the bias's gradients into `dp`
+/// and the input's into `dx`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn linear_back(
+    p: &[f32],
+    dp: &mut [L],
+    w: usize,
+    inp: usize,
+    dy: &[L],
+    x: &[L],
+    dx: &mut [L],
+    s: Option<&L>,
+) {
+    matvec_back(dy, &p[w..], x, inp, dx, &mut dp[w..]);
+    let s = s.copied().unwrap_or([1.0; LANES]);
+    let b = w + dy.len() * inp;
+    for (acc, d) in dp[b..b + dy.len()].iter_mut().zip(dy) {
+        fma_lanes(acc, d, &s);
     }
 }
 
@@ -442,73 +463,56 @@ impl FusedGnn {
             let scaled = |d: &[L], s: &L| -> Vec<L> {
                 d.iter().map(|x| std::array::from_fn(|l| x[l] * s[l])).collect()
             };
-            let bias_grad = |dp: &mut [L], at: usize, d: &[L], s: Option<&L>| {
-                let s = s.copied().unwrap_or([1.0; LANES]);
-                for (acc, x) in dp[at..at + d.len()].iter_mut().zip(d) {
-                    fma_lanes(acc, x, &s);
-                }
-            };
-            // robot
+            let (w_msg, w_self) = (|c| shape.w_msg(c), |t| shape.w_self(t));
+            let (r, t) = (0..inp, inp..2 * inp);
+            // robot: from the target (1, scaled by its attention), the obstacles (3), itself
             let dr_ = &dpre[..out];
-            let d1 = scaled(dr_, &y[n]);
-            matvec_back(
-                &d1,
-                &p[shape.w_msg(1)..],
+            linear_back(
+                p,
+                dp,
+                w_msg(1),
+                inp,
+                &scaled(dr_, &y[n]),
                 node(1),
-                inp,
-                Some(&mut dh_in[inp..2 * inp]),
-                &mut dp[shape.w_msg(1)..],
+                &mut dh_in[t.clone()],
+                None,
             );
-            bias_grad(dp, shape.b_msg(1), &d1, None);
-            matvec_back(
+            linear_back(
+                p,
+                dp,
+                w_msg(3),
+                inp,
                 dr_,
-                &p[shape.w_msg(3)..],
-                &agg[..inp],
-                inp,
-                Some(&mut dagg[..inp]),
-                &mut dp[shape.w_msg(3)..],
+                &agg[r.clone()],
+                &mut dagg[r.clone()],
+                Some(&g.ysum[0]),
             );
-            bias_grad(dp, shape.b_msg(3), dr_, Some(&g.ysum[0]));
-            matvec_back(
-                dr_,
-                &p[shape.w_self(0)..],
-                node(0),
-                inp,
-                Some(&mut dh_in[..inp]),
-                &mut dp[shape.w_self(0)..],
-            );
-            bias_grad(dp, shape.b_self(0), dr_, None);
-            // target
+            linear_back(p, dp, w_self(0), inp, dr_, node(0), &mut dh_in[r.clone()], None);
+            // target: from the robot (0, scaled), the obstacles (5), itself
             let dt = &dpre[out..2 * out];
-            let d0 = scaled(dt, &y[1]);
-            matvec_back(
-                &d0,
-                &p[shape.w_msg(0)..],
+            linear_back(
+                p,
+                dp,
+                w_msg(0),
+                inp,
+                &scaled(dt, &y[1]),
                 node(0),
-                inp,
-                Some(&mut dh_in[..inp]),
-                &mut dp[shape.w_msg(0)..],
+                &mut dh_in[r.clone()],
+                None,
             );
-            bias_grad(dp, shape.b_msg(0), &d0, None);
-            matvec_back(
+            linear_back(
+                p,
+                dp,
+                w_msg(5),
+                inp,
                 dt,
-                &p[shape.w_msg(5)..],
-                &agg[inp..2 * inp],
-                inp,
-                Some(&mut dagg[inp..2 * inp]),
-                &mut dp[shape.w_msg(5)..],
+                &agg[t.clone()],
+                &mut dagg[t.clone()],
+                Some(&g.ysum[1]),
             );
-            bias_grad(dp, shape.b_msg(5), dt, Some(&g.ysum[1]));
-            matvec_back(
-                dt,
-                &p[shape.w_self(1)..],
-                node(1),
-                inp,
-                Some(&mut dh_in[inp..2 * inp]),
-                &mut dp[shape.w_self(1)..],
-            );
-            bias_grad(dp, shape.b_self(1), dt, None);
-            // obstacles
+            linear_back(p, dp, w_self(1), inp, dt, node(1), &mut dh_in[t.clone()], None);
+            // obstacles: the other obstacles (6), themselves, and the shared
+            // robot (2) and target (4) messages, whose gradients sum over them
             let (mut ds2, mut ds4) = (vec![ZERO; out], vec![ZERO; out]);
             for u in 0..n_obs {
                 let du = &dpre[(u + 2) * out..(u + 3) * out];
@@ -517,43 +521,21 @@ impl FusedGnn {
                     fma_lanes(&mut ds2[j], &y0u, d);
                     fma_lanes(&mut ds4[j], &y1u, d);
                 }
-                matvec_back(
-                    du,
-                    &p[shape.w_msg(6)..],
-                    &agg[(u + 2) * inp..(u + 3) * inp],
+                let own = (u + 2) * inp..(u + 3) * inp;
+                linear_back(
+                    p,
+                    dp,
+                    w_msg(6),
                     inp,
-                    Some(&mut dagg[(u + 2) * inp..(u + 3) * inp]),
-                    &mut dp[shape.w_msg(6)..],
-                );
-                bias_grad(dp, shape.b_msg(6), du, Some(&g.ysum[u + 2]));
-                matvec_back(
                     du,
-                    &p[shape.w_self(2)..],
-                    node(u + 2),
-                    inp,
-                    Some(&mut dh_in[(u + 2) * inp..(u + 3) * inp]),
-                    &mut dp[shape.w_self(2)..],
+                    &agg[own.clone()],
+                    &mut dagg[own.clone()],
+                    Some(&g.ysum[u + 2]),
                 );
-                bias_grad(dp, shape.b_self(2), du, None);
+                linear_back(p, dp, w_self(2), inp, du, node(u + 2), &mut dh_in[own], None);
             }
-            matvec_back(
-                &ds2,
-                &p[shape.w_msg(2)..],
-                node(0),
-                inp,
-                Some(&mut dh_in[..inp]),
-                &mut dp[shape.w_msg(2)..],
-            );
-            bias_grad(dp, shape.b_msg(2), &ds2, None);
-            matvec_back(
-                &ds4,
-                &p[shape.w_msg(4)..],
-                node(1),
-                inp,
-                Some(&mut dh_in[inp..2 * inp]),
-                &mut dp[shape.w_msg(4)..],
-            );
-            bias_grad(dp, shape.b_msg(4), &ds4, None);
+            linear_back(p, dp, w_msg(2), inp, &ds2, node(0), &mut dh_in[r], None);
+            linear_back(p, dp, w_msg(4), inp, &ds4, node(1), &mut dh_in[t], None);
             // The aggregation back to the obstacles' inputs.
             for o in 0..n_obs {
                 for u in 0..n {
@@ -572,17 +554,6 @@ impl FusedGnn {
     }
 }
 
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    let data = match s {
-        CpuStorage::F32(v) => v.as_slice(),
-        _ => candle_core::bail!("fused-gnn: only f32 is supported"),
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => candle_core::bail!("fused-gnn: inputs must be contiguous"),
-    }
-}
-
 impl CustomOp3 for FusedGnn {
     fn name(&self) -> &'static str {
         "fused-gnn"
@@ -597,7 +568,8 @@ impl CustomOp3 for FusedGnn {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (p, nodes, att) = (f32_slice(s1, l1)?, f32_slice(s2, l2)?, f32_slice(s3, l3)?);
+        let slice = |s, l| crate::ops::f32_slice(s, l, "fused-gnn");
+        let (p, nodes, att) = (slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
         let (b, n, _) = l2.shape().dims3()?;
         if p.len() != self.param_count() || n < 3 || l3.shape().dims3()? != (b, n, n) {
             candle_core::bail!(
