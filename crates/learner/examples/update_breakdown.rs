@@ -46,7 +46,8 @@ fn main() -> anyhow::Result<()> {
     let ret = Tensor::from_vec((0..mb).map(|i| (i % 11) as f32).collect(), mb, &dev)?;
     let mut adam = Adam::new(model.params.len(), 3e-4, 1e-5);
     let mut params = model.params.to_flat()?;
-    let mut t = [0.0f64; 6];
+    let mut t = [0.0f64; 7];
+    let readout = candle_core::Var::from_tensor(&model.gnn.forward(&batch)?.detach())?;
     for _ in 0..reps {
         let s0 = Instant::now();
         let gnn = model.gnn.forward(&batch)?;
@@ -72,6 +73,12 @@ fn main() -> anyhow::Result<()> {
         let g = model.gnn.forward(&batch)?.sum_all()?.backward()?;
         std::hint::black_box(g);
         t[5] += s5.elapsed().as_secs_f64();
+        let s6 = Instant::now();
+        let out = model.heads(readout.as_tensor())?;
+        let log_prob = model.log_prob(&out.mean, &actions)?;
+        let loss = minibatch_loss(&log_prob, &old, &adv, &out.value, &ret, 0.2, 0.5, None)?;
+        std::hint::black_box(loss.loss.backward()?);
+        t[6] += s6.elapsed().as_secs_f64();
     }
     let ms = |x: f64| 1e3 * x / reps as f64;
     println!("minibatch {mb}, {reps} reps, mean ms:");
@@ -81,5 +88,6 @@ fn main() -> anyhow::Result<()> {
     println!("  grads, clip, Adam, write back {:8.2}", ms(t[3]));
     println!("  step (all but the first line) {:8.2}", ms(t[4]));
     println!("  graph network forward+backward{:8.2}", ms(t[5]));
+    println!("  heads + loss forward+backward {:8.2}", ms(t[6]));
     Ok(())
 }

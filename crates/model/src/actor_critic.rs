@@ -85,9 +85,13 @@ impl ActorCritic {
 
     /// Action means and values of a batch.
     pub fn forward(&self, batch: &GraphBatch) -> Result<PolicyOutput> {
-        let features = self.gnn.forward(batch)?;
-        let mean = run_mlp(&self.policy_head, &features)?;
-        let value = run_mlp(&self.value_head, &features)?.squeeze(D::Minus1)?;
+        self.heads(&self.gnn.forward(batch)?)
+    }
+
+    /// The policy and value heads on a readout `[B, 5F]`.
+    pub fn heads(&self, features: &Tensor) -> Result<PolicyOutput> {
+        let mean = run_mlp(&self.policy_head, features)?;
+        let value = run_mlp(&self.value_head, features)?.squeeze(D::Minus1)?;
         Ok(PolicyOutput { mean, value })
     }
 
