@@ -201,6 +201,12 @@ struct Group {
     agg: Vec<Vec<L>>,
     /// `sum_o y(o -> u)` for each node.
     ysum: Vec<L>,
+    /// The Eq. (19) readout, `[5F]`.
+    readout: Vec<L>,
+    /// Per feature, the obstacle holding the max and the min (the readout's
+    /// gradient goes to them).
+    argmax: Vec<[usize; LANES]>,
+    argmin: Vec<[usize; LANES]>,
 }
 
 impl FusedGnn {
@@ -315,6 +321,9 @@ impl FusedGnn {
             pre: Vec::new(),
             agg: Vec::new(),
             ysum,
+            readout: Vec::new(),
+            argmax: Vec::new(),
+            argmin: Vec::new(),
         };
         for shape in &self.layers {
             let (inp, out) = (shape.inp, shape.out);
@@ -391,19 +400,20 @@ impl FusedGnn {
             group.pre.push(pre);
             group.h.push(next);
         }
+        (group.readout, group.argmax, group.argmin) = self.readout(&group);
         group
     }
 
-    /// The readout of a group: `[lane][5F]`, and the arg-extrema per feature.
+    /// The readout of a group, `[5F]`, and the arg-extrema per feature
+    /// (computed once, at the end of the forward pass).
     fn readout(&self, g: &Group) -> (Vec<L>, Vec<[usize; LANES]>, Vec<[usize; LANES]>) {
         let f = self.last_out();
-        let (n, n_obs) = (g.n, g.n - 2);
+        let n_obs = g.n - 2;
         let h = g.h.last().expect("the output");
         let mut out = vec![ZERO; 5 * f];
         let (mut amax, mut amin) = (vec![[0usize; LANES]; f], vec![[0usize; LANES]; f]);
         out[..f].copy_from_slice(&h[..f]);
         out[f..2 * f].copy_from_slice(&h[f..2 * f]);
-        let _ = n;
         for k in 0..f {
             for l in 0..LANES {
                 let (mut sum, mut imax, mut imin) = (0.0f32, 0, 0);
@@ -432,7 +442,7 @@ impl FusedGnn {
     fn backward_group(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [L]) {
         let f = self.last_out();
         let (n, n_obs) = (g.n, g.n - 2);
-        let (_, amax, amin) = self.readout(g);
+        let (amax, amin) = (&g.argmax, &g.argmin);
         // Readout back to the last embeddings.
         let mut dh = vec![ZERO; n * f];
         dh[..2 * f].copy_from_slice(&dr[..2 * f]);
@@ -585,7 +595,7 @@ impl CustomOp3 for FusedGnn {
         let mut groups = Vec::with_capacity(b.div_ceil(LANES));
         for first in (0..b).step_by(LANES) {
             let g = self.forward_group_fast(p, nodes, att, b, n, first);
-            let (r, _, _) = self.readout(&g);
+            let r = &g.readout;
             for l in 0..LANES.min(b - first) {
                 for (k, v) in r.iter().enumerate() {
                     out[(first + l) * width + k] = v[l];
