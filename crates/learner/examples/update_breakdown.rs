@@ -6,9 +6,6 @@
 use std::time::Instant;
 
 use actor::config::Config;
-use actor::fam::Fam;
-use actor::observation::GraphObservation;
-use actor::world::World;
 use candle_core::{Device, Tensor};
 use learner::adam::{clip_global_norm, Adam};
 use learner::loss::minibatch_loss;
@@ -20,23 +17,7 @@ fn main() -> anyhow::Result<()> {
     let mb: usize = args.next().map_or(2048, |a| a.parse().expect("MINIBATCH"));
     let reps: usize = args.next().map_or(20, |a| a.parse().expect("REPS"));
     let config = Config::default();
-    let fam = Fam::new(&config.fam);
-    let mut world = World::new(&config.world, &config.reward)?;
-    let mut obs = GraphObservation::default();
-    let n = 9;
-    let (mut nodes, mut att) = (vec![0.0; mb * n * 6], vec![0.0; mb * n * n]);
-    world.reset(1);
-    for k in 0..mb {
-        if world.is_done() {
-            world.reset(k as u64);
-        }
-        world.step([0.3, 0.5]);
-        obs.observe(&world, &fam);
-        obs.write_compact(
-            &mut nodes[k * n * 6..(k + 1) * n * 6],
-            &mut att[k * n * n..(k + 1) * n * n],
-        );
-    }
+    let (nodes, att, n) = learner::bench::sample_graphs(&config, mb)?;
     let batch = GraphBatch::from_slices(&nodes, &att, n)?;
     let model = ActorCritic::new(&config.model)?;
     let dev = Device::Cpu;

@@ -32,8 +32,9 @@ pub struct UpdateBench {
     pub minibatch: usize,
 }
 
-/// `count` graphs of `config.world.obstacles` obstacles, from episodes under random actions.
-fn sample_graphs(config: &Config, count: usize) -> anyhow::Result<(Vec<f32>, Vec<f32>, usize)> {
+/// `count` graphs of `config.world.obstacles` obstacles, from episodes under
+/// pseudo-random actions: node features, attention, and the node count.
+pub fn sample_graphs(config: &Config, count: usize) -> anyhow::Result<(Vec<f32>, Vec<f32>, usize)> {
     let fam = Fam::new(&config.fam);
     let mut world = World::new(&config.world, &config.reward)?;
     let mut obs = GraphObservation::default();

@@ -110,7 +110,12 @@ impl ShmSource {
     }
 
     fn publish(&self, policy: &ActorCritic, version: u64) -> anyhow::Result<()> {
-        let flat = policy.params.to_flat()?;
+        self.send_weights(version, policy.params.layout_hash(), &policy.params.to_flat()?)
+    }
+
+    /// Writes a [`WeightsMessage`] in place in a loaned sample, sends it and
+    /// wakes the actors.
+    fn send_weights(&self, version: u64, param_layout_hash: u64, flat: &[f32]) -> anyhow::Result<()> {
         anyhow::ensure!(
             flat.len() <= MAX_PARAMS,
             "{} parameters exceed the payload's {MAX_PARAMS}",
@@ -123,7 +128,7 @@ impl ShmSource {
             std::ptr::addr_of_mut!((*ptr).layout_version).write(LAYOUT_VERSION);
             std::ptr::addr_of_mut!((*ptr).len).write(flat.len() as u32);
             std::ptr::addr_of_mut!((*ptr).version).write(version);
-            std::ptr::addr_of_mut!((*ptr).param_layout_hash).write(policy.params.layout_hash());
+            std::ptr::addr_of_mut!((*ptr).param_layout_hash).write(param_layout_hash);
             let params = std::ptr::addr_of_mut!((*ptr).params) as *mut f32;
             std::ptr::copy_nonoverlapping(flat.as_ptr(), params, flat.len());
             std::ptr::write_bytes(params.add(flat.len()), 0, MAX_PARAMS - flat.len());
@@ -274,18 +279,7 @@ impl TransitionSource for ShmSource {
 
     fn finish(&mut self) -> anyhow::Result<()> {
         // The reserved version tells every actor that the run is over.
-        let mut sample = self.weights.loan_uninit().map_err(debug)?;
-        let ptr = sample.payload_mut().as_mut_ptr();
-        // SAFETY: every field is written before assume_init.
-        unsafe {
-            std::ptr::addr_of_mut!((*ptr).layout_version).write(LAYOUT_VERSION);
-            std::ptr::addr_of_mut!((*ptr).len).write(0);
-            std::ptr::addr_of_mut!((*ptr).version).write(shm_types::FINISHED_VERSION);
-            std::ptr::addr_of_mut!((*ptr).param_layout_hash).write(0);
-            std::ptr::write_bytes(std::ptr::addr_of_mut!((*ptr).params) as *mut f32, 0, MAX_PARAMS);
-            sample.assume_init().send().map_err(debug)?;
-        }
-        self.weights_ready.notify().map_err(debug)?;
+        self.send_weights(shm_types::FINISHED_VERSION, 0, &[])?;
         // Stay until the actors have read it and left (at most a few seconds):
         // a sample dies with its publisher.
         let deadline = Instant::now() + Duration::from_secs(3);
