@@ -188,9 +188,11 @@ pub fn run_actor(config: &Config, opts: &ActorOptions) -> anyhow::Result<ActorEx
     let mut collector = Collector::new(config, share.clone(), opts.actor_id as u64)?;
     let model = ActorCritic::new(&config.model)?;
     let hash = model.params.layout_hash();
-    eprintln!(
+    crate::say!(
         "actor {} of run {run}: environments {share:?}, seed {}, layout v{}",
-        opts.actor_id, config.run.seed, opts.layout_version
+        opts.actor_id,
+        config.run.seed,
+        opts.layout_version
     );
 
     let started = Instant::now();
@@ -222,7 +224,7 @@ pub fn run_actor(config: &Config, opts: &ActorOptions) -> anyhow::Result<ActorEx
             } {
                 let w = sample.payload();
                 if w.version == shm_types::FINISHED_VERSION {
-                    eprintln!("actor {}: the learner finished the run", opts.actor_id);
+                    crate::say!("actor {}: the learner finished the run", opts.actor_id);
                     return Ok(ActorExit::Finished);
                 }
                 if last_version.is_none_or(|v| w.version > v) {

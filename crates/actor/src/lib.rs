@@ -17,6 +17,7 @@ pub mod eval;
 pub mod fam;
 pub mod fam_io;
 pub mod graph;
+pub mod log;
 pub mod network_policy;
 pub mod observation;
 pub mod policy;

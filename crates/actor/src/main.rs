@@ -110,7 +110,7 @@ fn main() {
     model::configure_threads();
     actor::transport::quiet_logging();
     if let Err(err) = run(Cli::parse()) {
-        eprintln!("error: {err:#}");
+        actor::say!("error: {err:#}");
         std::process::exit(1);
     }
 }
@@ -148,7 +148,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if episodes == 0 {
                 bail!("--episodes must be at least 1");
             }
-            eprintln!("actor eval: policy {policy}, seed {seed}, config {config_name}");
+            actor::say!("actor eval: policy {policy}, seed {seed}, config {config_name}");
             let mut policy = load_policy(&policy, &config)?;
             let bar = if json {
                 ProgressBar::hidden()
@@ -200,13 +200,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 startup_timeout: std::time::Duration::from_secs_f64(startup_timeout.max(0.0)),
                 layout_version: layout_version.unwrap_or(shm_types::LAYOUT_VERSION),
             };
-            eprintln!("actor run: config {config_name}");
+            actor::say!("actor run: config {config_name}");
             let r = actor::actor_process::run_actor(&config, &opts);
             actor::actor_process::in_actor(r, &opts)?;
         }
         Command::Cleanup => {
             let removed = actor::transport::cleanup_dead_nodes()?;
-            eprintln!("actor cleanup: removed the resources of {removed} dead processes");
+            actor::say!("actor cleanup: removed the resources of {removed} dead processes");
         }
         Command::Render {
             policy,
@@ -215,13 +215,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
         } => {
             check_obstacle_count("--obstacles", obstacles)?;
-            eprintln!("actor render: policy {policy}, seed {seed}, config {config_name}");
+            actor::say!("actor render: policy {policy}, seed {seed}, config {config_name}");
             let mut config = config;
             config.world.obstacles = obstacles;
             let mut policy = load_policy(&policy, &config)?;
             let (svg, outcome) = actor::render::render_episode(&config, policy.as_mut(), seed)?;
             std::fs::write(&out, svg).with_context(|| format!("cannot write {}", out.display()))?;
-            eprintln!(
+            actor::say!(
                 "wrote {}: {:?} after {} steps, return {:.2}",
                 out.display(),
                 outcome.cause,

@@ -86,7 +86,7 @@ fn main() {
     model::configure_threads();
     actor::transport::quiet_logging();
     if let Err(err) = run(Cli::parse()) {
-        eprintln!("error: {err:#}");
+        actor::say!("error: {err:#}");
         std::process::exit(1);
     }
 }
@@ -131,7 +131,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     let run_id = run_id.context("--transport shm needs --run-id")?;
                     let absent = std::time::Duration::from_secs_f64(absent_after.max(0.0));
                     let mut source = learner::shm_source::ShmSource::new(&config, &run_id, actors, absent)?;
-                    eprintln!("learner: run id {run_id}, {actors} actor processes");
+                    actor::say!("learner: run id {run_id}, {actors} actor processes");
                     train(&config, &mut source, &opts)
                 }
             }
@@ -139,7 +139,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Plot { run_dirs, out } => {
             let out = out.unwrap_or_else(|| run_dirs[0].join("curves.png"));
             learner::plot::plot_runs(&run_dirs, &out)?;
-            eprintln!("wrote {}", out.display());
+            actor::say!("wrote {}", out.display());
             Ok(())
         }
         Command::BenchUpdate {

@@ -215,7 +215,7 @@ impl TransitionSource for ShmSource {
                     }
                     if !reported[k] {
                         reported[k] = true;
-                        eprintln!(
+                        actor::say!(
                             "learner: actor {k} of run {} is {} (last seen {} ms ago); waiting up to {:?} for it",
                             self.run,
                             if state == Liveness::Dead { "dead, its resources cleaned" } else { "absent" },
@@ -224,7 +224,7 @@ impl TransitionSource for ShmSource {
                         );
                     }
                     if seen.elapsed() > self.absent_after {
-                        eprintln!(
+                        actor::say!(
                             "learner: actor {k} of run {} is gone; iteration {} goes on without environments {share:?}",
                             self.run,
                             version + 1

@@ -180,7 +180,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         config.to_toml()
     );
     log.write_all(header.as_bytes())?;
-    eprintln!(
+    actor::say!(
         "learner: run {} (seed {}), from iteration {}",
         dir.display(),
         config.run.seed,
@@ -256,7 +256,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
             100.0 * row.success_rate
         ));
         if !opts.progress {
-            eprintln!("{}", row.summary());
+            actor::say!("{}", row.summary());
         }
         if collected.stale_dropped > 0 || !collected.missing_envs.is_empty() {
             let note = format!(
@@ -264,7 +264,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
                 row.iteration, collected.stale_dropped, collected.missing_envs
             );
             writeln!(log, "{note}")?;
-            eprintln!("{note}");
+            actor::say!("{note}");
         }
 
         let iteration = run.state.iteration;
