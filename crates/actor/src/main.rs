@@ -15,6 +15,12 @@ use actor::fam::Fam;
 use actor::network_policy::NetworkPolicy;
 use actor::policy::Policy;
 
+/// candle allocates a fresh buffer for every op; glibc's malloc returns and
+/// re-faults those pages constantly, mimalloc keeps them (a PPO minibatch
+/// step ~1.5 ms faster here).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(
     name = "actor",

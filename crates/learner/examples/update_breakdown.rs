@@ -11,6 +11,9 @@ use learner::adam::{clip_global_norm, Adam};
 use learner::loss::minibatch_loss;
 use model::{ActorCritic, GraphBatch};
 
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> anyhow::Result<()> {
     model::configure_threads();
     let mut args = std::env::args().skip(1);

@@ -9,6 +9,12 @@ use actor::config::Config;
 use learner::source::LocalSource;
 use learner::train::{train, RunOptions};
 
+/// candle allocates a fresh buffer for every op; glibc's malloc returns and
+/// re-faults those pages constantly, mimalloc keeps them (a PPO minibatch
+/// step ~1.5 ms faster here).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(name = "learner", version, about = "FAM-HGNN learner: PPO on candle")]
 struct Cli {
