@@ -66,6 +66,11 @@ impl Physics {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::ZERO;
         world.integration_parameters.dt = dt;
+        // The robot is the world's only body, kinematic and without contacts:
+        // the solver's substeps would only split its pose integration into
+        // equal parts (the same pose up to rounding). One substep makes a
+        // world step ~27% faster here (examples/shared_world.rs).
+        world.integration_parameters.num_solver_iterations = 1;
         let robot = world.insert_body(RigidBodyBuilder::kinematic_velocity_based().can_sleep(false));
         Self { world, robot }
     }
