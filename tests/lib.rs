@@ -102,3 +102,18 @@ pub fn small_config(dir: &Path, n_envs: usize, n_steps: usize, iterations: usize
     .unwrap();
     path
 }
+
+/// One column of a run's metrics.csv, by name.
+pub fn column(run_dir: &Path, name: &str) -> Vec<f64> {
+    let text = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
+    let mut lines = text.lines();
+    let k = lines
+        .next()
+        .unwrap()
+        .split(',')
+        .position(|c| c == name)
+        .unwrap_or_else(|| panic!("metrics.csv has no column {name}"));
+    lines
+        .map(|l| l.split(',').nth(k).unwrap().parse().unwrap())
+        .collect()
+}

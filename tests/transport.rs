@@ -68,6 +68,18 @@ fn launch_sh_runs_the_smoke_config_with_two_actors() {
         "every iteration ran"
     );
     assert!(err.contains("actor 1: the learner finished the run"), "{err}");
+    // The transport's own figures, measured on every iteration.
+    for (p50, p99) in column(&run_dir, "chunk_p50_us")
+        .into_iter()
+        .zip(column(&run_dir, "chunk_p99_us"))
+    {
+        assert!(
+            p50 > 0.0 && p50 <= p99,
+            "chunk latency p50 {p50} us, p99 {p99} us"
+        );
+    }
+    let waits = column(&run_dir, "actor_wait_s");
+    assert!(waits.iter().all(|w| w.is_finite() && *w >= 0.0), "{waits:?}");
     assert_run_gone(&launched_run_id(&String::from_utf8_lossy(&out.stdout)));
 }
 
@@ -211,7 +223,7 @@ fn an_actor_of_another_layout_version_is_refused() {
     assert!(!status.success());
     let err = stderr_of(actor);
     assert!(
-        err.contains("v99") && err.contains(&format!("v{}", 1)),
+        err.contains("v99") && err.contains(&format!("v{}", shm_types::LAYOUT_VERSION)),
         "both versions are named: {err}"
     );
     // A clean stop: SIGTERM reaches the learner's WaitSet as a termination request.

@@ -76,6 +76,7 @@ impl ChunkSink<'_> {
             header.len = len as u32;
             header.seq = self.seq[env];
             header.next_value = next_value;
+            header.sent_at_ns = shm_types::monotonic_ns();
             addr_of_mut!((*ptr).header).write(header);
             let chunk = chunk.assume_init();
             chunk
@@ -202,6 +203,7 @@ pub fn run_actor(config: &Config, opts: &ActorOptions) -> anyhow::Result<ActorEx
     let mut last_check = Instant::now();
     loop {
         // Wait for weights newer than the last ones acted with.
+        let waiting_since = Instant::now();
         let mut newest: Option<u64> = None;
         loop {
             if !layout_checked {
@@ -250,6 +252,7 @@ pub fn run_actor(config: &Config, opts: &ActorOptions) -> anyhow::Result<ActorEx
         }
         let version = newest.expect("set above");
         last_version = Some(version);
+        let weights_wait_ns = waiting_since.elapsed().as_nanos() as u64;
 
         // Collect this actor's share of the iteration.
         let mut sink = ChunkSink {
@@ -264,6 +267,7 @@ pub fn run_actor(config: &Config, opts: &ActorOptions) -> anyhow::Result<ActorEx
                     actor_id: opts.actor_id as u32,
                     env_id: collector.global_index(e) as u32,
                     policy_version: version as u32,
+                    weights_wait_ns,
                     ..ChunkHeader::default()
                 })
                 .collect(),

@@ -8,10 +8,10 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 
 use crate::ppo::UpdateStats;
-use crate::source::EpisodeRecord;
+use crate::source::{EpisodeRecord, TransportStats};
 
 /// The columns of `metrics.csv`, in order.
-pub const COLUMNS: [&str; 18] = [
+pub const COLUMNS: [&str; 26] = [
     "iteration",
     "transitions",
     "episodes",
@@ -30,10 +30,32 @@ pub const COLUMNS: [&str; 18] = [
     "update_s",
     "transitions_per_s",
     "wall_s",
+    "batch_s",
+    "forward_s",
+    "backward_s",
+    "optimizer_s",
+    "publish_s",
+    "actor_wait_s",
+    "chunk_p50_us",
+    "chunk_p99_us",
 ];
 
-/// The columns that depend on the machine's speed, not on the computation.
-pub const TIMING_COLUMNS: [&str; 4] = ["collect_s", "update_s", "transitions_per_s", "wall_s"];
+/// The columns that depend on the machine's speed, not on the computation
+/// (the last four are NaN for the in-process source).
+pub const TIMING_COLUMNS: [&str; 12] = [
+    "collect_s",
+    "update_s",
+    "transitions_per_s",
+    "wall_s",
+    "batch_s",
+    "forward_s",
+    "backward_s",
+    "optimizer_s",
+    "publish_s",
+    "actor_wait_s",
+    "chunk_p50_us",
+    "chunk_p99_us",
+];
 
 /// One iteration's figures.
 #[derive(Debug, Clone, PartialEq)]
@@ -60,6 +82,8 @@ pub struct IterationMetrics {
     pub transitions_per_s: f64,
     /// Seconds of training so far (across resumes).
     pub wall_s: f64,
+    /// What the transport measured, if the transitions came through one.
+    pub transport: Option<TransportStats>,
 }
 
 impl IterationMetrics {
@@ -76,6 +100,7 @@ impl IterationMetrics {
         update_s: f64,
         transitions_per_s: f64,
         wall_s: f64,
+        transport: Option<TransportStats>,
     ) -> Self {
         let n = window.len() as f64;
         let (mean_return, success_rate) = if window.is_empty() {
@@ -98,6 +123,7 @@ impl IterationMetrics {
             update_s,
             transitions_per_s,
             wall_s,
+            transport,
         }
     }
 
@@ -123,7 +149,22 @@ impl IterationMetrics {
             format!("{:.3}", self.update_s),
             format!("{:.1}", self.transitions_per_s),
             format!("{:.2}", self.wall_s),
+            format!("{:.3}", u.times.batch_s),
+            format!("{:.3}", u.times.forward_s),
+            format!("{:.3}", u.times.backward_s),
+            format!("{:.3}", u.times.optimizer_s),
         ]
+        .into_iter()
+        .chain(match &self.transport {
+            Some(t) => [
+                format!("{:.5}", t.publish_s),
+                format!("{:.3}", t.actor_wait_s),
+                format!("{:.0}", t.chunk_p50_us),
+                format!("{:.0}", t.chunk_p99_us),
+            ],
+            None => std::array::from_fn(|_| "NaN".to_string()),
+        })
+        .collect::<Vec<_>>()
         .join(",")
     }
 

@@ -12,6 +12,7 @@ use candle_core::{Device, Tensor};
 use model::{ActorCritic, GraphBatch};
 use rand::seq::SliceRandom;
 use rand_pcg::Pcg64Mcg;
+use std::time::Instant;
 
 use crate::adam::{clip_global_norm, Adam};
 use crate::loss::{minibatch_loss, normalize_advantages};
@@ -36,6 +37,21 @@ pub struct UpdateStats {
     pub minibatches: usize,
     /// Whether the KL early stop fired.
     pub kl_stopped: bool,
+    /// Where the update's time went.
+    pub times: UpdateTimes,
+}
+
+/// Seconds of an update per phase, summed over its minibatches.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct UpdateTimes {
+    /// Gathering the minibatch's graphs and columns into tensors.
+    pub batch_s: f64,
+    /// The forward pass and the loss.
+    pub forward_s: f64,
+    /// The backward pass.
+    pub backward_s: f64,
+    /// Flattening the gradients, clipping, Adam, writing the parameters back.
+    pub optimizer_s: f64,
 }
 
 /// Runs the epochs of one PPO update on `buffer`; updates `model` in place.
@@ -56,6 +72,7 @@ pub fn update(
     'epochs: for _ in 0..cfg.epochs {
         indices.shuffle(rng);
         for mb in indices.chunks(cfg.minibatch_size) {
+            let phase = Instant::now();
             buffer.gather_graphs(mb, &mut nodes, &mut attention);
             let batch = GraphBatch::from_slices(&nodes, &attention, buffer.n_nodes)?;
             let column = |v: Vec<f32>| Tensor::from_vec(v, mb.len(), &Device::Cpu);
@@ -66,6 +83,7 @@ pub fn update(
                 &mb.iter().map(|&i| advantages[i]).collect::<Vec<_>>(),
             ))?;
             let ret = column(mb.iter().map(|&i| returns[i]).collect())?;
+            let phase = lap(phase, &mut sums.times.batch_s);
 
             let out = model.forward(&batch)?;
             let log_prob = model.log_prob(&out.mean, &actions)?;
@@ -80,6 +98,7 @@ pub fn update(
                 cfg.vf_coef,
                 Some((&entropy, cfg.ent_coef)),
             )?;
+            let phase = lap(phase, &mut sums.times.forward_s);
             evaluated += 1;
             sums.policy_loss += loss.policy_loss;
             sums.value_loss += loss.value_loss;
@@ -91,10 +110,12 @@ pub fn update(
             }
 
             let grads = loss.loss.backward()?;
+            let phase = lap(phase, &mut sums.times.backward_s);
             let mut flat = model.params.flat_grads(&grads)?;
             sums.grad_norm += clip_global_norm(&mut flat, cfg.max_grad_norm);
             adam.step(&mut params, &flat);
             model.params.set_flat(&params)?;
+            lap(phase, &mut sums.times.optimizer_s);
             sums.minibatches += 1;
         }
         sums.epochs_completed += 1;
@@ -108,4 +129,11 @@ pub fn update(
         grad_norm: sums.grad_norm / sums.minibatches.max(1) as f32,
         ..sums
     })
+}
+
+/// Adds the time since `since` to `total`; returns now, the next phase's start.
+fn lap(since: Instant, total: &mut f64) -> Instant {
+    let now = Instant::now();
+    *total += (now - since).as_secs_f64();
+    now
 }

@@ -13,6 +13,7 @@ use actor::collector::{env_share, EpisodeRecord};
 use actor::config::Config;
 use actor::transport::{self, Ipc, Liveness, Sizing, WAIT_SLICE};
 use anyhow::bail;
+use hdrhistogram::Histogram;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -24,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use shm_types::{flags, TrajectoryChunk, WeightsMessage, CHUNK_CAPACITY, LAYOUT_VERSION, MAX_PARAMS};
 
 use crate::rollout::RolloutBuffer;
-use crate::source::{Collected, TransitionSource};
+use crate::source::{Collected, TransitionSource, TransportStats};
 
 /// The learner's ports of a run.
 pub struct ShmSource {
@@ -132,6 +133,7 @@ impl ShmSource {
             let params = std::ptr::addr_of_mut!((*ptr).params) as *mut f32;
             std::ptr::copy_nonoverlapping(flat.as_ptr(), params, flat.len());
             std::ptr::write_bytes(params.add(flat.len()), 0, MAX_PARAMS - flat.len());
+            std::ptr::addr_of_mut!((*ptr).sent_at_ns).write(shm_types::monotonic_ns());
             sample.assume_init().send().map_err(debug)?;
         }
         self.weights_ready.notify().map_err(debug)?;
@@ -152,6 +154,9 @@ impl TransitionSource for ShmSource {
             "rollout buffer shape"
         );
         self.publish(policy, version)?;
+        let publish_s = start.elapsed().as_secs_f64();
+        let mut latency = Histogram::<u64>::new(3).expect("3 significant digits are valid");
+        let mut actor_wait_ns: Vec<Option<u64>> = vec![None; self.sizing.actors];
         let chunks_per_env = self.n_steps.div_ceil(CHUNK_CAPACITY);
         let mut received = vec![vec![false; chunks_per_env]; self.n_envs];
         let mut done_envs = vec![false; self.n_envs];
@@ -183,6 +188,10 @@ impl TransitionSource for ShmSource {
                 if h.policy_version as u64 != version || env >= self.n_envs || seq >= chunks_per_env {
                     stale += 1;
                     continue;
+                }
+                let _ = latency.record(shm_types::monotonic_ns().saturating_sub(h.sent_at_ns) / 1000);
+                if let Some(wait) = actor_wait_ns.get_mut(h.actor_id as usize) {
+                    wait.get_or_insert(h.weights_wait_ns);
                 }
                 for (j, t) in chunk.valid().iter().enumerate() {
                     let step = seq * CHUNK_CAPACITY + j;
@@ -269,11 +278,22 @@ impl TransitionSource for ShmSource {
             self.running.returns[e] = 0.0;
             self.running.lengths[e] = 0;
         }
+        let waits: Vec<f64> = actor_wait_ns
+            .iter()
+            .flatten()
+            .map(|&ns| ns as f64 * 1e-9)
+            .collect();
         Ok(Collected {
             episodes,
             seconds: start.elapsed().as_secs_f64(),
             stale_dropped: stale,
             missing_envs: (0..self.n_envs).filter(|&e| missing[e]).collect(),
+            transport: Some(TransportStats {
+                publish_s,
+                actor_wait_s: waits.iter().sum::<f64>() / waits.len().max(1) as f64,
+                chunk_p50_us: latency.value_at_quantile(0.5) as f64,
+                chunk_p99_us: latency.value_at_quantile(0.99) as f64,
+            }),
         })
     }
 

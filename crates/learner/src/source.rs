@@ -25,6 +25,22 @@ pub struct Collected {
     /// Environments whose transitions are missing from this iteration (an
     /// actor died and did not come back in time); PPO skips them.
     pub missing_envs: Vec<usize>,
+    /// How the transport fared (transports only).
+    pub transport: Option<TransportStats>,
+}
+
+/// What a transport measured during one collection.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TransportStats {
+    /// Seconds to write and send the weights.
+    pub publish_s: f64,
+    /// Mean over the actors of how long each waited for these weights.
+    pub actor_wait_s: f64,
+    /// Chunk latency (an actor's send to the learner holding the chunk),
+    /// median and 99th percentile, microseconds.
+    pub chunk_p50_us: f64,
+    /// See `chunk_p50_us`.
+    pub chunk_p99_us: f64,
 }
 
 /// A source of on-policy transitions.

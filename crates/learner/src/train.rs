@@ -245,6 +245,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
             update_seconds,
             active.len() as f64 / seconds,
             s.wall_seconds,
+            collected.transport.clone(),
         );
         metrics.append(&row)?;
         writeln!(log, "{}", row.summary())?;

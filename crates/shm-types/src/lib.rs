@@ -18,7 +18,7 @@ use iceoryx2::prelude::ZeroCopySend;
 /// Version of the memory layout of every payload in this crate.
 ///
 /// It is repeated in each payload's `type_name` (checked by a test).
-pub const LAYOUT_VERSION: u32 = 1;
+pub const LAYOUT_VERSION: u32 = 2;
 
 /// Largest number of obstacles a transition can carry.
 pub const MAX_OBSTACLES: usize = 16;
@@ -60,7 +60,7 @@ pub mod flags {
 /// Node `0` is the robot, node `1` the target, nodes `2..2 + n_obstacles`
 /// the obstacles; slots past the scene's node count are zero.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("fam_hgnn::Transition@v1")]
+#[type_name("fam_hgnn::Transition@v2")]
 #[repr(C)]
 pub struct Transition {
     /// Node features of the observation the action was taken in.
@@ -87,7 +87,7 @@ pub struct Transition {
 
 /// Header of a [`TrajectoryChunk`].
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
-#[type_name("fam_hgnn::ChunkHeader@v1")]
+#[type_name("fam_hgnn::ChunkHeader@v2")]
 #[repr(C)]
 pub struct ChunkHeader {
     /// Must equal [`LAYOUT_VERSION`]; checked on arrival as a second guard.
@@ -102,19 +102,21 @@ pub struct ChunkHeader {
     pub seq: u64,
     /// Number of valid transitions, at most [`CHUNK_CAPACITY`].
     pub len: u32,
-    /// Reserved, zero.
-    pub _pad: u32,
     /// Value of the observation that follows the last transition (the GAE
     /// bootstrap at a segment's end).
     pub next_value: f32,
-    /// Reserved, zero.
-    pub _pad2: u32,
+    /// [`monotonic_ns`] just before the send: the learner measures each
+    /// chunk's latency from it (one clock for every process of a host).
+    pub sent_at_ns: u64,
+    /// How long the actor waited for the weights this chunk was collected
+    /// with, in nanoseconds: the actors' idle share of a run.
+    pub weights_wait_ns: u64,
 }
 
 /// A contiguous segment of one environment's trajectory: the unit an actor
 /// sends to the learner.
 #[derive(Debug, ZeroCopySend)]
-#[type_name("fam_hgnn::TrajectoryChunk@v1")]
+#[type_name("fam_hgnn::TrajectoryChunk@v2")]
 #[repr(C)]
 pub struct TrajectoryChunk {
     /// Who sent it, with which policy, and how much of it is valid.
@@ -131,7 +133,7 @@ pub const FINISHED_VERSION: u64 = u64::MAX;
 
 /// The policy's parameters, flat, as the learner publishes them after an update.
 #[derive(Debug, ZeroCopySend)]
-#[type_name("fam_hgnn::WeightsMessage@v1")]
+#[type_name("fam_hgnn::WeightsMessage@v2")]
 #[repr(C)]
 pub struct WeightsMessage {
     /// Must equal [`LAYOUT_VERSION`].
@@ -142,8 +144,23 @@ pub struct WeightsMessage {
     pub version: u64,
     /// Hash of the parameters' names and shapes: actors refuse other layouts.
     pub param_layout_hash: u64,
+    /// [`monotonic_ns`] just before the send.
+    pub sent_at_ns: u64,
     /// The flat parameters, in the model's order.
     pub params: [f32; MAX_PARAMS],
+}
+
+/// `CLOCK_MONOTONIC` in nanoseconds: the clock `std::time::Instant` reads
+/// on Linux, shared by every process of a host, hence comparable across the
+/// shared-memory boundary (an `Instant` itself cannot be sent).
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 impl WeightsMessage {
@@ -195,12 +212,12 @@ const _: () = {
     );
     assert!(size_of::<Transition>() == 1760);
     assert!(align_of::<Transition>() == 4);
-    assert!(size_of::<ChunkHeader>() == 40);
+    assert!(size_of::<ChunkHeader>() == 48);
     assert!(align_of::<ChunkHeader>() == 8);
-    assert!(size_of::<TrajectoryChunk>() == 40 + CHUNK_CAPACITY * 1760);
+    assert!(size_of::<TrajectoryChunk>() == 48 + CHUNK_CAPACITY * 1760);
     assert!(align_of::<TrajectoryChunk>() == 8);
     assert!(MAX_NODES == 18);
-    assert!(size_of::<WeightsMessage>() == 24 + 4 * MAX_PARAMS);
+    assert!(size_of::<WeightsMessage>() == 32 + 4 * MAX_PARAMS);
     assert!(align_of::<WeightsMessage>() == 8);
 };
 
@@ -236,6 +253,14 @@ mod tests {
         assert_eq!(chunk.valid().len(), 3);
         chunk.header.len = u32::MAX;
         assert_eq!(chunk.valid().len(), CHUNK_CAPACITY);
+    }
+
+    #[test]
+    fn the_monotonic_clock_advances_with_time() {
+        let a = monotonic_ns();
+        std::thread::sleep(std::time::Duration::from_millis(2));
+        let b = monotonic_ns();
+        assert!(b >= a + 2_000_000, "{a} -> {b}");
     }
 
     #[test]
