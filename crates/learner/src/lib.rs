@@ -10,6 +10,8 @@
 
 pub mod adam;
 pub mod bench;
+pub mod bench_report;
+pub mod collect_bench;
 pub mod gae;
 pub mod loss;
 pub mod metrics;
@@ -19,3 +21,4 @@ pub mod rollout;
 pub mod shm_source;
 pub mod source;
 pub mod train;
+pub mod transport_bench;

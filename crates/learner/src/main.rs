@@ -86,6 +86,83 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Latency of a chunk (actor -> learner) and of a weights broadcast
+    /// (learner -> every actor), iceoryx2 against a Unix-domain socket.
+    BenchTransport {
+        /// Messages of each kind per transport (the first --warmup not timed).
+        #[arg(long, default_value_t = 10_000)]
+        messages: usize,
+        /// Receivers of the weights broadcast.
+        #[arg(long, default_value_t = 2)]
+        actors: usize,
+        /// Messages sent before the timing starts.
+        #[arg(long, default_value_t = 100)]
+        warmup: usize,
+        /// The run id of the services (default: bench-transport-<pid>).
+        #[arg(long)]
+        run_id: Option<String>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Writes BENCHMARKS.md and its plots from the measurements of scripts/bench.sh.
+    BenchReport {
+        /// The folder of measurements.
+        #[arg(long)]
+        dir: PathBuf,
+        /// The markdown file to write.
+        #[arg(long, default_value = "BENCHMARKS.md")]
+        out: PathBuf,
+        /// Folder of the PNG plots.
+        #[arg(long, default_value = "bench")]
+        plots: PathBuf,
+        /// Hand-written notes appended as they are (what was tried).
+        #[arg(long)]
+        notes: Option<PathBuf>,
+    },
+    /// A peer process of bench-transport.
+    #[command(hide = true)]
+    BenchTransportPeer {
+        #[arg(long)]
+        role: learner::transport_bench::PeerRole,
+        #[arg(long)]
+        run: String,
+        #[arg(long)]
+        peer: usize,
+        #[arg(long)]
+        peers: usize,
+        #[arg(long)]
+        messages: usize,
+        #[arg(long)]
+        socket: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Collection throughput of actor processes (the learner only receiving)
+    /// for each actor count and environments per actor.
+    BenchCollect {
+        /// TOML config (default: the built-in SPEC values).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Actor counts, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "1,2,3,4")]
+        actors: Vec<usize>,
+        /// Environments per actor, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "1,4")]
+        envs: Vec<usize>,
+        /// Steps per environment and iteration.
+        #[arg(long, default_value_t = 1024)]
+        steps: usize,
+        /// Iterations timed per point (after one warm-up iteration).
+        #[arg(long, default_value_t = 3)]
+        iterations: usize,
+        /// Prefix of each point's run id (default: bench-collect-<pid>).
+        #[arg(long)]
+        run_id: Option<String>,
+        /// Print JSON (one array of points).
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() {
@@ -170,6 +247,91 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     "minibatch step ({} graphs of {} nodes): {:.2} ms; forward 1 / 16 / 64 graphs: {:.0} / {:.0} / {:.0} us",
                     r.minibatch, r.nodes, r.update_ms, r.infer_us_b1, r.infer_us_b16, r.infer_us_b64
                 );
+            }
+            Ok(())
+        }
+        Command::BenchTransport {
+            messages,
+            actors,
+            warmup,
+            run_id,
+            json,
+        } => {
+            let run = run_id.unwrap_or_else(|| format!("bench-transport-{}", std::process::id()));
+            let r = learner::transport_bench::run(&run, messages, actors, warmup)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                for (what, c) in [("chunk", &r.chunk), ("weights", &r.weights)] {
+                    for (via, p) in [("iceoryx2", &c.iceoryx2), ("socket", &c.uds)] {
+                        println!(
+                            "{what:8} {via:9} p50 {:8.1} us  p99 {:8.1} us  p99.9 {:8.1} us  max {:8.1} us  ({} messages)",
+                            p.p50_us, p.p99_us, p.p999_us, p.max_us, p.count
+                        );
+                    }
+                }
+            }
+            Ok(())
+        }
+        Command::BenchReport {
+            dir,
+            out,
+            plots,
+            notes,
+        } => {
+            learner::bench_report::write_report(&dir, &out, &plots, notes.as_deref())?;
+            actor::say!("wrote {}", out.display());
+            Ok(())
+        }
+        Command::BenchTransportPeer {
+            role,
+            run,
+            peer,
+            peers,
+            messages,
+            socket,
+            out,
+        } => learner::transport_bench::peer(&learner::transport_bench::PeerArgs {
+            role,
+            run,
+            peer,
+            peers,
+            messages,
+            socket,
+            out,
+        }),
+        Command::BenchCollect {
+            config,
+            actors,
+            envs,
+            steps,
+            iterations,
+            run_id,
+            json,
+        } => {
+            let prefix = run_id.unwrap_or_else(|| format!("bench-collect-{}", std::process::id()));
+            let config = match config {
+                Some(p) => Config::load(&p).context("bench-collect config")?,
+                None => Config::default(),
+            };
+            let actor_exe = learner::collect_bench::actor_binary()?;
+            let mut points = Vec::new();
+            for &a in &actors {
+                for &e in &envs {
+                    let p = learner::collect_bench::measure(
+                        &prefix, &config, &actor_exe, a, e, steps, iterations,
+                    )?;
+                    if !json {
+                        println!(
+                            "{a} actors x {e} envs: {:.0} transitions/s (chunk p50 {:.0} us, actors waited {:.3} s per iteration)",
+                            p.transitions_per_s, p.chunk_p50_us, p.actor_wait_s
+                        );
+                    }
+                    points.push(p);
+                }
+            }
+            if json {
+                println!("{}", serde_json::to_string(&points)?);
             }
             Ok(())
         }

@@ -1,0 +1,84 @@
+#!/usr/bin/env bash
+# Measures every stage of the system on this machine and rewrites
+# BENCHMARKS.md and its plots (bench/*.png) from the measurements.
+#
+#   scripts/bench.sh [--quick] [--out FILE]
+#
+#   --quick     short measurements (about a minute): checks the script, not for quoting
+#   --out FILE  the report to write (default BENCHMARKS.md; plots go to bench/ beside it)
+#
+# Sections: 1 the world (bench-env), 2 transport latency (bench-transport),
+# 3 collection throughput against actors (bench-collect), 4 the learner
+# (bench-update and the iteration split of section 5's run), 5 end to end
+# (scripts/launch.sh on configs/paper.toml for a fixed number of iterations).
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+quick=0
+out="$root/BENCHMARKS.md"
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --quick) quick=1; shift ;;
+    --out) out="$2"; shift 2 ;;
+    -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
+    *) echo "bench.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
+  esac
+done
+case "$out" in /*) ;; *) out="$PWD/$out" ;; esac
+plots="$(dirname "$out")/bench"
+
+if [ -z "${FAM_HGNN_BIN:-}" ]; then
+  cargo build --release --quiet --manifest-path "$root/Cargo.toml" -p learner -p actor
+fi
+bin="${FAM_HGNN_BIN:-$root/target/release}"
+cores="$(nproc)"
+
+if [ "$quick" = 1 ]; then
+  mode=quick env_seconds=0.5 env_reps=1 update_reps=1 update_inner=10
+  collect_actors="1,2" collect_envs="1,4" collect_steps=512 collect_iters=2 e2e_iters=1
+else
+  mode=full env_seconds=3 env_reps=3 update_reps=3 update_inner=20
+  collect_actors="$(seq -s, 1 $((2 * cores)))" collect_envs="1,4,16" collect_steps=2048 collect_iters=3
+  e2e_iters=5
+fi
+
+work="$(mktemp -d "${TMPDIR:-/tmp}/fam-hgnn-bench.XXXXXX")"
+trap 'rm -rf "$work"' EXIT
+say() { echo "bench.sh: $*" >&2; }
+record() { printf '%s\t%s\n' "$1" "$2" >> "$work/commands.tsv"; }
+record mode "$mode"
+
+say "[1/5] the world, 3, 7 and 13 obstacles ($env_reps x ${env_seconds}s each)"
+record env "actor bench-env --obstacles K --seconds $env_seconds --json (K = 3, 7, 13; $env_reps runs each)"
+for k in 3 7 13; do
+  for ((r = 0; r < env_reps; r++)); do
+    "$bin/actor" bench-env --obstacles "$k" --seconds "$env_seconds" --json >> "$work/env.jsonl"
+  done
+done
+
+say "[2/5] transport latency, iceoryx2 and a Unix socket (10,000 messages each)"
+record transport "learner bench-transport --messages 10000 --actors $cores --json"
+"$bin/learner" bench-transport --messages 10000 --actors "$cores" --json > "$work/transport.json"
+
+say "[3/5] collection throughput, actors $collect_actors x environments $collect_envs"
+record collect "learner bench-collect --actors $collect_actors --envs $collect_envs --steps $collect_steps --iterations $collect_iters --json"
+"$bin/learner" bench-collect --actors "$collect_actors" --envs "$collect_envs" --steps "$collect_steps" \
+  --iterations "$collect_iters" --json > "$work/collect.json"
+
+say "[4/5] the PPO minibatch step ($update_reps runs)"
+record update "learner bench-update --reps $update_inner --json ($update_reps runs)"
+for ((r = 0; r < update_reps; r++)); do
+  "$bin/learner" bench-update --reps "$update_inner" --json >> "$work/update.jsonl"
+done
+
+say "[5/5] end to end: scripts/launch.sh, configs/paper.toml, $e2e_iters iterations, $cores actors"
+record e2e "scripts/launch.sh --config configs/paper.toml --actors $cores --stop-after $e2e_iters"
+start="$(date +%s.%N)"
+FAM_HGNN_BIN="$bin" "$root/scripts/launch.sh" --config "$root/configs/paper.toml" --actors "$cores" \
+  --run-dir "$work/e2e" --stop-after "$e2e_iters" > "$work/e2e.log" 2>&1 || {
+  say "the end-to-end run failed; its log:"; cat "$work/e2e.log" >&2; exit 1; }
+end="$(date +%s.%N)"
+awk -v a="$start" -v b="$end" -v n="$cores" -v k="$e2e_iters" \
+  'BEGIN { printf "{\"seconds\": %.3f, \"actors\": %d, \"iterations\": %d}\n", b - a, n, k }' > "$work/e2e.json"
+
+"$bin/learner" bench-report --dir "$work" --out "$out" --plots "$plots" --notes "$root/bench/tried.md"
+say "wrote $out and $plots/"
