@@ -442,6 +442,15 @@ impl Config {
         if let Err((field, problem)) = self.model.validate() {
             return Err(ConfigError::Invalid { field, problem });
         }
+        if self.model.kind == ModelKind::Mlp && self.model.mlp_obstacles != w.obstacles {
+            return invalid(
+                "model.mlp_obstacles",
+                format!(
+                    "must equal world.obstacles ({}) for the MLP baseline, got {}",
+                    w.obstacles, self.model.mlp_obstacles
+                ),
+            );
+        }
 
         let p = &self.ppo;
         at_least_one("ppo.n_envs", p.n_envs)?;

@@ -31,10 +31,10 @@ fn main() -> anyhow::Result<()> {
     let mut adam = Adam::new(model.params.len(), 3e-4, 1e-5);
     let mut params = model.params.to_flat()?;
     let mut t = [0.0f64; 7];
-    let readout = candle_core::Var::from_tensor(&model.gnn.forward(&batch)?.detach())?;
+    let readout = candle_core::Var::from_tensor(&model.encoder.typed().unwrap().forward(&batch)?.detach())?;
     for _ in 0..reps {
         let s0 = Instant::now();
-        let gnn = model.gnn.forward(&batch)?;
+        let gnn = model.encoder.typed().unwrap().forward(&batch)?;
         let s1 = Instant::now();
         drop(gnn);
         let out = model.forward(&batch)?;
@@ -54,7 +54,13 @@ fn main() -> anyhow::Result<()> {
         t[3] += (s4 - s3).as_secs_f64();
         t[4] += (s4 - s1).as_secs_f64();
         let s5 = Instant::now();
-        let g = model.gnn.forward(&batch)?.sum_all()?.backward()?;
+        let g = model
+            .encoder
+            .typed()
+            .unwrap()
+            .forward(&batch)?
+            .sum_all()?
+            .backward()?;
         std::hint::black_box(g);
         t[5] += s5.elapsed().as_secs_f64();
         let s6 = Instant::now();

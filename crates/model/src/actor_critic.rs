@@ -8,22 +8,23 @@ use shm_types::ACTION_DIM;
 
 use crate::batch::GraphBatch;
 use crate::config::ModelConfig;
-use crate::fam_hgnn::{Dense, FamHgnn};
+use crate::encoder::Encoder;
+use crate::fam_hgnn::Dense;
 use crate::ops;
 use crate::params::{orthogonal, ParamSet};
 
 /// `ln(2 pi) / 2`.
 const HALF_LN_TWO_PI: f32 = 0.918_938_5;
 
-/// The graph network, a policy MLP for the action means, a value MLP, and
-/// a state-independent log standard deviation. The graph network is shared
-/// by both heads.
+/// The encoder (a graph network and its readout, or the flat MLP), a policy
+/// MLP for the action means, a value MLP, and a state-independent log
+/// standard deviation. The encoder is shared by both heads.
 #[derive(Debug, Clone)]
 pub struct ActorCritic {
     /// Every trainable parameter, in a fixed order.
     pub params: ParamSet,
-    /// The graph embedding.
-    pub gnn: FamHgnn,
+    /// The network before the heads.
+    pub encoder: Encoder,
     policy_head: Vec<Dense>,
     value_head: Vec<Dense>,
     /// `[ACTION_DIM]`.
@@ -48,12 +49,12 @@ impl ActorCritic {
             .map_err(|(field, problem)| candle_core::Error::msg(format!("`{field}` {problem}")))?;
         let mut rng = Pcg64Mcg::seed_from_u64(cfg.init_seed);
         let mut params = ParamSet::default();
-        let gnn = FamHgnn::new(&mut params, &mut rng, cfg)?;
+        let encoder = Encoder::new(&mut params, &mut rng, cfg)?;
         let policy_head = mlp(
             &mut params,
             &mut rng,
             "pi",
-            gnn.readout_dim(),
+            encoder.out_dim(),
             &cfg.head_sizes,
             ACTION_DIM,
             0.01,
@@ -62,7 +63,7 @@ impl ActorCritic {
             &mut params,
             &mut rng,
             "vf",
-            gnn.readout_dim(),
+            encoder.out_dim(),
             &cfg.head_sizes,
             1,
             1.0,
@@ -70,7 +71,7 @@ impl ActorCritic {
         let log_std = params.add("log_std", vec![cfg.log_std_init; ACTION_DIM], &[ACTION_DIM])?;
         Ok(Self {
             params,
-            gnn,
+            encoder,
             policy_head,
             value_head,
             log_std,
@@ -85,10 +86,10 @@ impl ActorCritic {
 
     /// Action means and values of a batch.
     pub fn forward(&self, batch: &GraphBatch) -> Result<PolicyOutput> {
-        self.heads(&self.gnn.forward(batch)?)
+        self.heads(&self.encoder.forward(batch)?)
     }
 
-    /// The policy and value heads on a readout `[B, 5F]`.
+    /// The policy and value heads on the encoder's output.
     pub fn heads(&self, features: &Tensor) -> Result<PolicyOutput> {
         let mean = run_mlp(&self.policy_head, features)?;
         let value = run_mlp(&self.value_head, features)?.squeeze(D::Minus1)?;

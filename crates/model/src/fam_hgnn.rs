@@ -139,7 +139,40 @@ pub struct Embeddings {
 }
 
 impl GraphLayer {
-    fn new(params: &mut ParamSet, name: &str, rng: &mut Pcg64Mcg, inp: usize, out: usize) -> Result<Self> {
+    /// A heterogeneous layer (a message weight and bias per edge type, a
+    /// self-loop per node type), or with `relational` an R-GCN layer (a
+    /// message weight per edge type without bias, one self-loop shared by
+    /// every node type: the same tensors three times, so that their
+    /// gradients add up).
+    fn new(
+        params: &mut ParamSet,
+        name: &str,
+        rng: &mut Pcg64Mcg,
+        inp: usize,
+        out: usize,
+        relational: bool,
+    ) -> Result<Self> {
+        if relational {
+            let msg = (0..7)
+                .map(|c| {
+                    let w = params.add(
+                        format!("{name}.rel.{c}.weight"),
+                        xavier_uniform(rng, out, inp),
+                        &[out, inp],
+                    )?;
+                    Ok(Dense {
+                        w,
+                        b: Tensor::zeros(out, candle_core::DType::F32, &Device::Cpu)?,
+                    })
+                })
+                .collect::<Result<_>>()?;
+            let shared = Dense::xavier(params, &format!("{name}.self"), rng, out, inp)?;
+            return Ok(Self {
+                msg,
+                self_loop: vec![shared.clone(), shared.clone(), shared],
+                out,
+            });
+        }
         let msg = (0..7)
             .map(|c| Dense::xavier(params, &format!("{name}.msg.{c}"), rng, out, inp))
             .collect::<Result<_>>()?;
@@ -204,7 +237,15 @@ impl FamHgnn {
         let mut layers = Vec::new();
         let mut inp = NODE_FEATURES;
         for (l, &out) in cfg.gnn_sizes.iter().enumerate() {
-            layers.push(GraphLayer::new(params, &format!("gnn.{l}"), rng, inp, out)?);
+            let relational = matches!(cfg.kind, ModelKind::Rgcn | ModelKind::FamRgcn);
+            layers.push(GraphLayer::new(
+                params,
+                &format!("gnn.{l}"),
+                rng,
+                inp,
+                out,
+                relational,
+            )?);
             inp = out;
         }
         let fused = crate::fused::FusedGnn::new(&cfg.gnn_sizes, cfg.activation);
@@ -224,11 +265,7 @@ impl FamHgnn {
     /// The final node embeddings of a batch.
     pub fn embed(&self, batch: &GraphBatch) -> Result<Embeddings> {
         let (b, n_nodes, f) = batch.nodes.dims3()?;
-        let attention = match self.kind {
-            ModelKind::FamHgnn => batch.attention.clone(),
-            ModelKind::Hgnn => all_ones_attention(b, n_nodes)?,
-        };
-        let y = EdgeWeights::new(attention)?;
+        let y = EdgeWeights::new(self.edge_weights(batch)?)?;
         let n = n_nodes - 2;
         let mut h = Embeddings {
             robot: batch.nodes.narrow(1, 0, 1)?.reshape((b, f))?,
@@ -257,11 +294,7 @@ impl FamHgnn {
     /// Embedding and readout: the fused op ([`crate::fused`]), one pass
     /// over the batch with a hand-written backward.
     pub fn forward(&self, batch: &GraphBatch) -> Result<Tensor> {
-        let (b, n_nodes, _) = batch.nodes.dims3()?;
-        let attention = match self.kind {
-            ModelKind::FamHgnn => batch.attention.clone(),
-            ModelKind::Hgnn => all_ones_attention(b, n_nodes)?,
-        };
+        let attention = self.edge_weights(batch)?;
         let mut parts = Vec::new();
         for layer in &self.layers {
             for d in layer.msg.iter().chain(&layer.self_loop) {
@@ -271,6 +304,17 @@ impl FamHgnn {
         }
         let params = Tensor::cat(&parts, 0)?;
         self.fused.apply(&params, &batch.nodes, &attention)
+    }
+
+    /// The weight of every edge: FAM's attention (FAM-HGNN, FAM-RGCN), 1
+    /// (HGNN), or R-GCN's per-relation mean `1 / |N_r(u)|` (RGCN).
+    pub fn edge_weights(&self, batch: &GraphBatch) -> Result<Tensor> {
+        let (b, n_nodes, _) = batch.nodes.dims3()?;
+        match self.kind {
+            ModelKind::Hgnn => all_ones_attention(b, n_nodes),
+            ModelKind::Rgcn => relation_mean_weights(b, n_nodes),
+            _ => Ok(batch.attention.clone()),
+        }
     }
 
     /// Embedding and readout op by op in candle: the reference the fused op
@@ -285,6 +329,26 @@ impl FamHgnn {
             Activation::Tanh => ops::fast_tanh(x),
         }
     }
+}
+
+/// R-GCN's normalisation `1 / c_{u,r}` on every edge `v -> u`, with `c_{u,r}`
+/// the number of sources of `u` of the edge's relation: 1 from the robot or
+/// the target, `n` from the obstacles into the robot or the target, `n - 1`
+/// from the other obstacles into an obstacle. 0 on the diagonal.
+fn relation_mean_weights(b: usize, n_nodes: usize) -> Result<Tensor> {
+    let n_obs = (n_nodes - 2) as f32;
+    let mut one = vec![0.0f32; n_nodes * n_nodes];
+    for v in 0..n_nodes {
+        for u in (0..n_nodes).filter(|&u| u != v) {
+            one[v * n_nodes + u] = match (v < 2, u < 2) {
+                (true, _) => 1.0,
+                (false, true) => 1.0 / n_obs,
+                (false, false) => 1.0 / (n_obs - 1.0),
+            };
+        }
+    }
+    let values: Vec<f32> = (0..b).flat_map(|_| one.iter().copied()).collect();
+    Tensor::from_vec(values, (b, n_nodes, n_nodes), &Device::Cpu)
 }
 
 /// Attention 1 on every edge (the HGNN ablation), 0 on the diagonal.

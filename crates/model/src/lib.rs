@@ -2,8 +2,9 @@
 //! learner (to train) run.
 //!
 //! A [`batch::GraphBatch`] of same-size scene graphs, with the FAM attention
-//! the actors computed, goes through the [`fam_hgnn::FamHgnn`] graph network
-//! and the [`actor_critic::ActorCritic`] heads. Parameters live in a
+//! the actors computed, goes through an [`encoder::Encoder`] (FAM-HGNN,
+//! [`fam_hgnn::FamHgnn`], or one of the baselines of SPEC section 7) and the
+//! [`actor_critic::ActorCritic`] heads. Parameters live in a
 //! [`params::ParamSet`] with a flat view for optimisers, checkpoints and the
 //! weight broadcast.
 
@@ -13,8 +14,11 @@ pub mod actor_critic;
 pub mod batch;
 pub mod checkpoint;
 pub mod config;
+pub mod encoder;
 pub mod fam_hgnn;
 pub mod fused;
+pub mod gat;
+pub mod gcn;
 pub mod ops;
 pub mod params;
 
@@ -23,7 +27,7 @@ mod tests;
 
 pub use actor_critic::{gaussian_sample, ActorCritic, PolicyOutput};
 pub use batch::GraphBatch;
-pub use config::{Activation, ModelConfig, ModelKind};
+pub use config::{Activation, ModelConfig, ModelKind, Readout};
 
 /// Sets the thread counts candle needs on this kind of machine, unless the
 /// user set them: unset, candle re-reads `/proc/cpuinfo` on every matmul, and

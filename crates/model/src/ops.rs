@@ -38,15 +38,33 @@ fn dims3(layout: &Layout, op: &str) -> Result<(usize, usize, usize)> {
 /// `attention` is `[B, N, N]` (`[src][dst]`, diagonal zero), `h_obs` is
 /// `[B, N - 2, F]`; the result is `[B, N, F]`. Only `h_obs` gets a gradient.
 pub fn attention_aggregate(attention: &Tensor, h_obs: &Tensor) -> Result<Tensor> {
-    attention
-        .contiguous()?
-        .apply_op2(&h_obs.contiguous()?, AttentionAggregate { transpose: false })
+    attention.contiguous()?.apply_op2(
+        &h_obs.contiguous()?,
+        AttentionAggregate {
+            transpose: false,
+            first: 2,
+        },
+    )
 }
 
-/// Forward: `transpose = false`, obstacles to all nodes. Backward:
-/// `transpose = true`, all nodes' gradients back to the obstacles.
+/// `out[b, u, :] = sum_v weights[b, v, u] * h[b, v, :]` over every node `v`:
+/// a weighted adjacency `[B, N, N]` (`[src][dst]`) applied to `h` `[B, N, F]`
+/// (the GCN's propagation). Only `h` gets a gradient.
+pub fn weighted_aggregate(weights: &Tensor, h: &Tensor) -> Result<Tensor> {
+    weights.contiguous()?.apply_op2(
+        &h.contiguous()?,
+        AttentionAggregate {
+            transpose: false,
+            first: 0,
+        },
+    )
+}
+
+/// Forward: `transpose = false`, the sources (nodes `first..N`) to all
+/// nodes. Backward: `transpose = true`, all nodes' gradients back to the sources.
 struct AttentionAggregate {
     transpose: bool,
+    first: usize,
 }
 
 impl CustomOp2 for AttentionAggregate {
@@ -65,19 +83,20 @@ impl CustomOp2 for AttentionAggregate {
         let x = f32_slice(s2, l2, self.name())?;
         let (b, n, n2) = dims3(l1, self.name())?;
         let (bx, rows, f) = dims3(l2, self.name())?;
-        if n != n2 || n < 2 || bx != b {
+        let first = self.first;
+        if n != n2 || n < first || bx != b {
             candle_core::bail!(
                 "attention-aggregate: attention {:?} and features {:?} disagree",
                 l1.dims(),
                 l2.dims()
             );
         }
-        let n_obs = n - 2;
+        let n_obs = n - first;
         let mut out;
         if !self.transpose {
             // x: [B, n_obs, F] -> out: [B, N, F]
             if rows != n_obs {
-                candle_core::bail!("attention-aggregate: {rows} obstacle rows for {n} nodes");
+                candle_core::bail!("attention-aggregate: {rows} source rows for {n} nodes");
             }
             out = vec![0.0f32; b * n * f];
             for g in 0..b {
@@ -86,7 +105,7 @@ impl CustomOp2 for AttentionAggregate {
                 let o = &mut out[g * n * f..(g + 1) * n * f];
                 for src in 0..n_obs {
                     let xrow = &xs[src * f..(src + 1) * f];
-                    let arow = &a[(src + 2) * n..(src + 3) * n];
+                    let arow = &a[(src + first) * n..(src + first + 1) * n];
                     for (u, &w) in arow.iter().enumerate() {
                         if w != 0.0 {
                             for (acc, &v) in o[u * f..(u + 1) * f].iter_mut().zip(xrow) {
@@ -107,7 +126,7 @@ impl CustomOp2 for AttentionAggregate {
                 let gs = &x[g * n * f..(g + 1) * n * f];
                 let o = &mut out[g * n_obs * f..(g + 1) * n_obs * f];
                 for src in 0..n_obs {
-                    let arow = &a[(src + 2) * n..(src + 3) * n];
+                    let arow = &a[(src + first) * n..(src + first + 1) * n];
                     let orow = &mut o[src * f..(src + 1) * f];
                     for (u, &w) in arow.iter().enumerate() {
                         if w != 0.0 {
@@ -130,7 +149,13 @@ impl CustomOp2 for AttentionAggregate {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let grad_x = att.apply_op2_no_bwd(&grad.contiguous()?, &AttentionAggregate { transpose: true })?;
+        let grad_x = att.apply_op2_no_bwd(
+            &grad.contiguous()?,
+            &AttentionAggregate {
+                transpose: true,
+                first: self.first,
+            },
+        )?;
         Ok((None, Some(grad_x)))
     }
 }
@@ -342,6 +367,33 @@ mod tests {
             }
         }
         check_grad(x, &[b, n - 2, f], |x| attention_aggregate(&att_t, x));
+    }
+
+    #[test]
+    fn weighted_aggregate_sums_over_every_source_and_its_gradient_checks() {
+        let dev = Device::Cpu;
+        let (b, n, f) = (2, 4, 3);
+        let w = values(b * n * n, 5);
+        let wt = Tensor::from_vec(w.clone(), (b, n, n), &dev).unwrap();
+        let x = values(b * n * f, 11);
+        let xt = Tensor::from_vec(x.clone(), (b, n, f), &dev).unwrap();
+        let out = weighted_aggregate(&wt, &xt)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        for g in 0..b {
+            for u in 0..n {
+                for k in 0..f {
+                    let expected: f32 = (0..n)
+                        .map(|v| w[g * n * n + v * n + u] * x[(g * n + v) * f + k])
+                        .sum();
+                    assert!((out[(g * n + u) * f + k] - expected).abs() < 1e-5);
+                }
+            }
+        }
+        check_grad(x, &[b, n, f], |x| weighted_aggregate(&wt, x));
     }
 
     #[test]

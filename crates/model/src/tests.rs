@@ -1,4 +1,5 @@
-//! The network against Eqs. (16)-(19) evaluated edge by edge.
+//! The networks against their definitions evaluated edge by edge: FAM-HGNN
+//! against Eqs. (16)-(19), each baseline of SPEC section 7 against its own.
 
 use candle_core::Tensor;
 
@@ -152,7 +153,9 @@ fn the_graph_network_equals_the_edge_by_edge_definition() {
     for n_obs in [1, 3, 7] {
         let scenes: Vec<_> = (0..4).map(|s| scene(n_obs, s)).collect();
         let out = model
-            .gnn
+            .encoder
+            .typed()
+            .unwrap()
             .forward(&batch_of(&scenes))
             .unwrap()
             .to_vec2::<f32>()
@@ -222,7 +225,15 @@ fn a_hand_computed_graph() {
         3,
     )
     .unwrap();
-    let out = model.gnn.forward(&batch).unwrap().to_vec2::<f32>().unwrap()[0].clone();
+    let out = model
+        .encoder
+        .typed()
+        .unwrap()
+        .forward(&batch)
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap()[0]
+        .clone();
     // robot:    1 (2*3 + .5) [type 1] + .5 (4*5 + .5) [type 3] + 2 - .25 = 6.5 + 10.25 + 1.75 = 18.5
     // target:   1 (1*1 + .5) [type 0] + .1 (6*5 + .5) [type 5] + 4 - .25 = 1.5 + 3.05 + 3.75 = 8.3
     // obstacle: .25 (3*1 + .5) [type 2] + .75 (5*3 + .5) [type 4] + 6 - .25 = .875 + 11.625 + 5.75 = 18.25
@@ -240,7 +251,7 @@ fn each_type_weight_reaches_only_its_own_messages() {
     };
     let model = ActorCritic::new(&cfg).unwrap();
     let batch = batch_of(&[scene(3, 1)]);
-    let base = model.gnn.embed(&batch).unwrap();
+    let base = model.encoder.typed().unwrap().embed(&batch).unwrap();
     let flat = model.params.to_flat().unwrap();
     let rows = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     // The destination node type each weight's messages arrive at.
@@ -257,7 +268,7 @@ fn each_type_weight_reaches_only_its_own_messages() {
             offset += p.var.elem_count();
         }
         model.params.set_flat(&f).unwrap();
-        let e = model.gnn.embed(&batch).unwrap();
+        let e = model.encoder.typed().unwrap().embed(&batch).unwrap();
         model.params.set_flat(&flat).unwrap();
         [
             rows(&e.robot) != rows(&base.robot),
@@ -293,13 +304,17 @@ fn hgnn_ignores_the_attention_and_fam_hgnn_does_not() {
         })
         .unwrap();
         let a = model
-            .gnn
+            .encoder
+            .typed()
+            .unwrap()
             .forward(&batch_of(&scenes))
             .unwrap()
             .to_vec2::<f32>()
             .unwrap();
         let b = model
-            .gnn
+            .encoder
+            .typed()
+            .unwrap()
             .forward(&batch_of(&flipped))
             .unwrap()
             .to_vec2::<f32>()
@@ -341,11 +356,14 @@ fn the_parameter_layout_is_fixed_by_the_config() {
 
 #[test]
 fn the_fused_network_equals_the_op_by_op_one_in_value_and_gradient() {
-    for (activation, sizes) in [
-        (crate::Activation::Relu, vec![10, 8]),
-        (crate::Activation::Tanh, vec![5, 7, 4]),
+    for (kind, activation, sizes) in [
+        (ModelKind::FamHgnn, crate::Activation::Relu, vec![10, 8]),
+        (ModelKind::FamHgnn, crate::Activation::Tanh, vec![5, 7, 4]),
+        (ModelKind::Rgcn, crate::Activation::Relu, vec![10, 8]),
+        (ModelKind::FamRgcn, crate::Activation::Tanh, vec![6, 4]),
     ] {
         let cfg = ModelConfig {
+            kind,
             activation,
             gnn_sizes: sizes,
             init_seed: 11,
@@ -365,8 +383,8 @@ fn the_fused_network_equals_the_op_by_op_one_in_value_and_gradient() {
             // 11 graphs: one whole group of eight lanes and a partial one.
             let scenes: Vec<_> = (0..11).map(|s| scene(n_obs, s + 3)).collect();
             let batch = batch_of(&scenes);
-            let fused = model.gnn.forward(&batch).unwrap();
-            let reference = model.gnn.forward_unfused(&batch).unwrap();
+            let fused = model.encoder.typed().unwrap().forward(&batch).unwrap();
+            let reference = model.encoder.typed().unwrap().forward_unfused(&batch).unwrap();
             let (a, b) = (
                 fused.to_vec2::<f32>().unwrap(),
                 reference.to_vec2::<f32>().unwrap(),
@@ -393,6 +411,299 @@ fn the_fused_network_equals_the_op_by_op_one_in_value_and_gradient() {
                     "{activation:?} {n_obs} obstacles, d/dp[{i}]: {x} vs {y}"
                 );
             }
+        }
+    }
+}
+
+// ---- The baselines of SPEC section 7, each against its own definition. ----
+
+/// A model of `kind` with every parameter nudged off its initial value (so
+/// that zero biases do not hide a term).
+fn nudged(kind: ModelKind, extra: impl FnOnce(&mut ModelConfig)) -> ActorCritic {
+    let mut cfg = ModelConfig {
+        kind,
+        init_seed: 5,
+        ..ModelConfig::default()
+    };
+    extra(&mut cfg);
+    let model = ActorCritic::new(&cfg).unwrap();
+    let flat: Vec<f32> = model
+        .params
+        .to_flat()
+        .unwrap()
+        .iter()
+        .enumerate()
+        .map(|(i, w)| w + 0.01 * ((i % 5) as f32 - 2.0))
+        .collect();
+    model.params.set_flat(&flat).unwrap();
+    model
+}
+
+fn assert_close(got: &Tensor, want: &[Vec<f64>], what: &str) {
+    let got = got.to_vec2::<f32>().unwrap();
+    assert_eq!(got.len(), want.len(), "{what}: rows");
+    for (g, (row, wrow)) in got.iter().zip(want).enumerate() {
+        assert_eq!(row.len(), wrow.len(), "{what}: width");
+        for (k, (x, y)) in row.iter().zip(wrow).enumerate() {
+            assert!(
+                (*x as f64 - y).abs() < 1e-4,
+                "{what}: graph {g}, [{k}]: {x} vs {y}"
+            );
+        }
+    }
+}
+
+/// R-GCN, edge by edge: `relu(W_0 h_u + b_0 + sum_v w_vu W_r(v,u) h_v)`
+/// with `w_vu = 1 / |N_r(u)|` or FAM's `y_vu`.
+fn reference_rgcn(params: &ParamSet, sizes: &[usize], (nodes, att): &Scene, fam: bool) -> Vec<Vec<f64>> {
+    let n = nodes.len();
+    let n_obs = (n - 2) as f64;
+    let mut h: Vec<Vec<f64>> = nodes.iter().map(|r| r.to_vec()).collect();
+    for (l, &out) in sizes.iter().enumerate() {
+        let zero = vec![0.0; out];
+        let mut next = Vec::new();
+        for u in 0..n {
+            let mut m = affine(
+                &param(params, &format!("gnn.{l}.self.weight")),
+                &param(params, &format!("gnn.{l}.self.bias")),
+                &h[u],
+            );
+            for v in (0..n).filter(|&v| v != u) {
+                let c = edge_type(v, u);
+                let weight = if fam {
+                    att[v][u]
+                } else {
+                    match (node_type(v), node_type(u)) {
+                        (2, 2) => 1.0 / (n_obs - 1.0),
+                        (2, _) => 1.0 / n_obs,
+                        _ => 1.0,
+                    }
+                };
+                let msg = affine(&param(params, &format!("gnn.{l}.rel.{c}.weight")), &zero, &h[v]);
+                for k in 0..out {
+                    m[k] += weight * msg[k];
+                }
+            }
+            next.push(m.iter().map(|x| x.max(0.0)).collect());
+        }
+        h = next;
+    }
+    h
+}
+
+#[test]
+fn rgcn_and_fam_rgcn_equal_their_edge_by_edge_definitions() {
+    for (kind, fam) in [(ModelKind::Rgcn, false), (ModelKind::FamRgcn, true)] {
+        let model = nudged(kind, |_| {});
+        for n_obs in [2, 5] {
+            let scenes: Vec<_> = (0..3).map(|s| scene(n_obs, s + 1)).collect();
+            let want: Vec<Vec<f64>> = scenes
+                .iter()
+                .map(|sc| reference_readout(&reference_rgcn(&model.params, &[10, 8], sc, fam)))
+                .collect();
+            let got = model.encoder.forward(&batch_of(&scenes)).unwrap();
+            assert_close(&got, &want, &format!("{kind:?}, {n_obs} obstacles"));
+        }
+    }
+}
+
+/// GCN, node by node: `relu(b + sum_v norm_vu W h_v)` with
+/// `norm_vu = a_vu / sqrt(d_v d_u)`, `a` the adjacency with self-loops.
+fn reference_gcn(params: &ParamSet, sizes: &[usize], (nodes, att): &Scene, fam: bool) -> Vec<Vec<f64>> {
+    let n = nodes.len();
+    let a = |v: usize, u: usize| {
+        if v == u {
+            1.0
+        } else if fam {
+            att[v][u]
+        } else {
+            1.0
+        }
+    };
+    let d: Vec<f64> = (0..n).map(|u| (0..n).map(|v| a(v, u)).sum()).collect();
+    let mut h: Vec<Vec<f64>> = nodes.iter().map(|r| r.to_vec()).collect();
+    for (l, &out) in sizes.iter().enumerate() {
+        let (w, b) = (
+            param(params, &format!("gcn.{l}.weight")),
+            param(params, &format!("gcn.{l}.bias")),
+        );
+        let zero = vec![0.0; out];
+        let next = (0..n)
+            .map(|u| {
+                let mut m = b.clone();
+                for v in 0..n {
+                    let wh = affine(&w, &zero, &h[v]);
+                    for k in 0..out {
+                        m[k] += a(v, u) / (d[v] * d[u]).sqrt() * wh[k];
+                    }
+                }
+                m.iter().map(|x| x.max(0.0)).collect()
+            })
+            .collect();
+        h = next;
+    }
+    h
+}
+
+#[test]
+fn gcn_and_fam_gcn_equal_their_node_by_node_definitions() {
+    for (kind, fam) in [(ModelKind::Gcn, false), (ModelKind::FamGcn, true)] {
+        let model = nudged(kind, |_| {});
+        for n_obs in [1, 4] {
+            let scenes: Vec<_> = (0..3).map(|s| scene(n_obs, s + 7)).collect();
+            let want: Vec<Vec<f64>> = scenes
+                .iter()
+                .map(|sc| reference_readout(&reference_gcn(&model.params, &[10, 8], sc, fam)))
+                .collect();
+            let got = model.encoder.forward(&batch_of(&scenes)).unwrap();
+            assert_close(&got, &want, &format!("{kind:?}, {n_obs} obstacles"));
+        }
+    }
+}
+
+/// GAT, head by head: scores `leaky(a_src . z_v + a_dst . z_u)`, a softmax
+/// over every source `v` (the node itself included), hidden layers
+/// concatenating the heads, the last averaging them.
+fn reference_gat(params: &ParamSet, sizes: &[usize], heads: usize, nodes: &[[f64; 6]]) -> Vec<Vec<f64>> {
+    let n = nodes.len();
+    let mut h: Vec<Vec<f64>> = nodes.iter().map(|r| r.to_vec()).collect();
+    for (l, &out) in sizes.iter().enumerate() {
+        let last = l + 1 == sizes.len();
+        let w = param(params, &format!("gat.{l}.weight"));
+        let (a_src, a_dst) = (
+            param(params, &format!("gat.{l}.att_src")),
+            param(params, &format!("gat.{l}.att_dst")),
+        );
+        let bias = param(params, &format!("gat.{l}.bias"));
+        let zero = vec![0.0; heads * out];
+        let z: Vec<Vec<f64>> = h.iter().map(|x| affine(&w, &zero, x)).collect();
+        let dot =
+            |a: &[f64], k: usize, v: usize| (0..out).map(|j| a[k * out + j] * z[v][k * out + j]).sum::<f64>();
+        let mut next = Vec::new();
+        for u in 0..n {
+            let mut per_head = vec![vec![0.0; out]; heads];
+            for (k, acc) in per_head.iter_mut().enumerate() {
+                let e: Vec<f64> = (0..n)
+                    .map(|v| {
+                        let s = dot(&a_src, k, v) + dot(&a_dst, k, u);
+                        if s > 0.0 {
+                            s
+                        } else {
+                            0.2 * s
+                        }
+                    })
+                    .collect();
+                let top = e.iter().cloned().fold(f64::MIN, f64::max);
+                let total: f64 = e.iter().map(|x| (x - top).exp()).sum();
+                for v in 0..n {
+                    let alpha = (e[v] - top).exp() / total;
+                    for j in 0..out {
+                        acc[j] += alpha * z[v][k * out + j];
+                    }
+                }
+            }
+            let merged: Vec<f64> = if last {
+                (0..out)
+                    .map(|j| per_head.iter().map(|p| p[j]).sum::<f64>() / heads as f64)
+                    .collect()
+            } else {
+                per_head.concat()
+            };
+            next.push(merged.iter().zip(&bias).map(|(x, b)| (x + b).max(0.0)).collect());
+        }
+        h = next;
+    }
+    h
+}
+
+#[test]
+fn gat_equals_its_head_by_head_definition() {
+    let model = nudged(ModelKind::Gat, |_| {});
+    for n_obs in [1, 3] {
+        let scenes: Vec<_> = (0..3).map(|s| scene(n_obs, s + 11)).collect();
+        let want: Vec<Vec<f64>> = scenes
+            .iter()
+            .map(|(nodes, _)| reference_readout(&reference_gat(&model.params, &[10, 8], 3, nodes)))
+            .collect();
+        let got = model.encoder.forward(&batch_of(&scenes)).unwrap();
+        assert_close(&got, &want, &format!("GAT, {n_obs} obstacles"));
+    }
+}
+
+#[test]
+fn the_mlp_baseline_is_a_tanh_network_of_the_flat_features_and_refuses_other_sizes() {
+    let model = nudged(ModelKind::Mlp, |c| c.mlp_obstacles = 3);
+    let scenes: Vec<_> = (0..2).map(|s| scene(3, s + 2)).collect();
+    let want: Vec<Vec<f64>> = scenes
+        .iter()
+        .map(|(nodes, _)| {
+            let mut x: Vec<f64> = nodes.iter().flatten().copied().collect();
+            for l in 0..2 {
+                x = affine(
+                    &param(&model.params, &format!("mlp.{l}.weight")),
+                    &param(&model.params, &format!("mlp.{l}.bias")),
+                    &x,
+                )
+                .iter()
+                .map(|v| v.tanh())
+                .collect();
+            }
+            x
+        })
+        .collect();
+    let got = model.encoder.forward(&batch_of(&scenes)).unwrap();
+    assert_close(&got, &want, "MLP");
+    let err = model
+        .encoder
+        .forward(&batch_of(&[scene(4, 1)]))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("exactly 3 obstacles"), "{err}");
+}
+
+#[test]
+fn each_readout_keeps_its_blocks_of_eq19() {
+    let scenes: Vec<_> = (0..2).map(|s| scene(4, s + 5)).collect();
+    let full = nudged(ModelKind::FamHgnn, |_| {})
+        .encoder
+        .forward(&batch_of(&scenes))
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    for (readout, from, width) in [
+        (crate::Readout::RobotTarget, 0, 16),
+        (crate::Readout::Mean, 16, 8),
+        (crate::Readout::Max, 24, 8),
+        (crate::Readout::Min, 32, 8),
+    ] {
+        let model = nudged(ModelKind::FamHgnn, |c| c.readout = readout);
+        assert_eq!(model.encoder.out_dim(), width);
+        let got = model.encoder.forward(&batch_of(&scenes)).unwrap();
+        let want: Vec<Vec<f64>> = full
+            .iter()
+            .map(|r| r[from..from + width].iter().map(|&x| x as f64).collect())
+            .collect();
+        assert_close(&got, &want, &format!("{readout:?}"));
+        // The heads take the narrower input, and the whole model runs.
+        let (means, values) = model.act(&batch_of(&scenes)).unwrap();
+        assert_eq!((means.len(), values.len()), (2, 2));
+    }
+}
+
+#[test]
+fn every_model_trains_end_to_end_gradients_reach_every_parameter() {
+    for kind in ModelKind::ALL {
+        let model = nudged(kind, |c| c.mlp_obstacles = 3);
+        let scenes: Vec<_> = (0..9).map(|s| scene(3, s + 1)).collect();
+        let out = model.forward(&batch_of(&scenes)).unwrap();
+        let loss = (out.mean.sqr().unwrap().sum_all().unwrap() + out.value.sum_all().unwrap()).unwrap();
+        let grads = loss.backward().unwrap();
+        for p in model.params.iter().filter(|p| p.name != "log_std") {
+            let g = grads
+                .get(p.var.as_tensor())
+                .unwrap_or_else(|| panic!("{kind:?}: no gradient for {}", p.name));
+            let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(norm > 0.0, "{kind:?}: zero gradient for {}", p.name);
         }
     }
 }
