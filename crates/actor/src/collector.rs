@@ -78,6 +78,7 @@ struct CollectorState {
 /// A group of environments acting under one policy.
 pub struct Collector {
     envs: Vec<Env>,
+    world_cfg: crate::config::WorldConfig,
     fam: Fam,
     rng: Pcg64Mcg,
     seed: u64,
@@ -107,7 +108,7 @@ impl Collector {
         let mut group = Vec::new();
         for e in envs {
             let mut world = World::new(&config.world, &config.reward)?;
-            world.reset(env_episode_seed(seed, e, 0));
+            start_episode(&mut world, &config.world, env_episode_seed(seed, e, 0))?;
             let mut obs = GraphObservation::default();
             obs.observe(&world, &fam);
             group.push(Env {
@@ -119,6 +120,7 @@ impl Collector {
         }
         Ok(Self {
             envs: group,
+            world_cfg: config.world.clone(),
             fam,
             rng: Pcg64Mcg::seed_from_u64(crate::seed::derive(seed, &[0xA0, stream])),
             seed,
@@ -142,14 +144,14 @@ impl Collector {
         self.envs[env].global_index
     }
 
-    /// The current graphs of every environment, as one batch.
-    fn current_batch(&mut self) -> anyhow::Result<GraphBatch> {
-        let n = self.envs[0].obs.n_nodes();
+    /// The current graphs of the environments `members` (all of one size), as one batch.
+    fn batch_of(&mut self, members: &[usize]) -> anyhow::Result<GraphBatch> {
+        let n = self.envs[members[0]].obs.n_nodes();
         let (nf, na) = (n * NODE_FEATURES, n * n);
-        self.nodes.resize(self.envs.len() * nf, 0.0);
-        self.attention.resize(self.envs.len() * na, 0.0);
-        for (k, env) in self.envs.iter().enumerate() {
-            env.obs.write_compact(
+        self.nodes.resize(members.len() * nf, 0.0);
+        self.attention.resize(members.len() * na, 0.0);
+        for (k, &e) in members.iter().enumerate() {
+            self.envs[e].obs.write_compact(
                 &mut self.nodes[k * nf..(k + 1) * nf],
                 &mut self.attention[k * na..(k + 1) * na],
             );
@@ -157,11 +159,36 @@ impl Collector {
         Ok(GraphBatch::from_slices(&self.nodes, &self.attention, n)?)
     }
 
+    /// The policy's means and values for every environment's current graph:
+    /// one batched forward pass per graph size (one in all, unless the
+    /// obstacle count is mixed).
+    fn act_all(&mut self, policy: &ActorCritic) -> anyhow::Result<(Vec<[f32; 2]>, Vec<f32>)> {
+        let mut sizes: Vec<usize> = self.envs.iter().map(|e| e.obs.n_nodes()).collect();
+        sizes.sort_unstable();
+        sizes.dedup();
+        if sizes.len() == 1 {
+            let all: Vec<usize> = (0..self.envs.len()).collect();
+            return Ok(policy.act(&self.batch_of(&all)?)?);
+        }
+        let (mut means, mut values) = (vec![[0.0; 2]; self.envs.len()], vec![0.0; self.envs.len()]);
+        for n in sizes {
+            let members: Vec<usize> = (0..self.envs.len())
+                .filter(|&e| self.envs[e].obs.n_nodes() == n)
+                .collect();
+            let (m, v) = policy.act(&self.batch_of(&members)?)?;
+            for (k, &e) in members.iter().enumerate() {
+                means[e] = m[k];
+                values[e] = v[k];
+            }
+        }
+        Ok((means, values))
+    }
+
     /// One step of every environment under `policy`, each reported to `sink`.
     pub fn step(&mut self, policy: &ActorCritic, sink: &mut dyn TransitionSink) -> anyhow::Result<()> {
         let log_std = policy.log_std_values()?;
         let log_std = [log_std[0], log_std[1]];
-        let (means, values) = policy.act(&self.current_batch()?)?;
+        let (means, values) = self.act_all(policy)?;
         for (e, env) in self.envs.iter_mut().enumerate() {
             let noise = [
                 StandardNormal.sample(&mut self.rng),
@@ -198,8 +225,8 @@ impl Collector {
             sink.record(e, &before, &record)?;
             if episode.is_some() {
                 env.episodes += 1;
-                env.world
-                    .reset(env_episode_seed(self.seed, env.global_index, env.episodes));
+                let seed = env_episode_seed(self.seed, env.global_index, env.episodes);
+                start_episode(&mut env.world, &self.world_cfg, seed)?;
                 env.obs.observe(&env.world, &self.fam);
             }
         }
@@ -209,7 +236,7 @@ impl Collector {
     /// The values of every environment's current observation (the GAE
     /// bootstrap at the end of a segment).
     pub fn values(&mut self, policy: &ActorCritic) -> anyhow::Result<Vec<f32>> {
-        Ok(policy.act(&self.current_batch()?)?.1)
+        Ok(self.act_all(policy)?.1)
     }
 
     /// The group's state, for a checkpoint.
@@ -240,6 +267,16 @@ impl Collector {
         self.rng = state.rng;
         Ok(())
     }
+}
+
+/// Resets `world` for the episode seeded `seed`, first drawing its obstacle
+/// count when the run mixes counts.
+fn start_episode(world: &mut World, cfg: &crate::config::WorldConfig, seed: u64) -> anyhow::Result<()> {
+    if !cfg.mixed_obstacles.is_empty() {
+        world.set_obstacle_count(cfg.obstacles_of_episode(seed))?;
+    }
+    world.reset(seed);
+    Ok(())
 }
 
 fn single(obs: &GraphObservation) -> anyhow::Result<GraphBatch> {

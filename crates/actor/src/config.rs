@@ -183,6 +183,28 @@ pub struct WorldConfig {
     pub obstacle_radius: f32,
     /// Obstacle centres are drawn from `U([-obstacle_range, obstacle_range]^2)`.
     pub obstacle_range: f32,
+    /// Mixed-size training (beyond the paper): `[min, max]` draws each
+    /// episode's obstacle count uniformly from `min..=max` (from the episode
+    /// seed); empty, every episode has `obstacles`.
+    pub mixed_obstacles: Vec<usize>,
+}
+
+impl WorldConfig {
+    /// The largest obstacle count an episode can have.
+    pub fn max_obstacles(&self) -> usize {
+        match self.mixed_obstacles[..] {
+            [_, hi] => hi,
+            _ => self.obstacles,
+        }
+    }
+
+    /// The obstacle count of the episode seeded `seed`.
+    pub fn obstacles_of_episode(&self, seed: u64) -> usize {
+        match self.mixed_obstacles[..] {
+            [lo, hi] => lo + (crate::seed::derive(seed, &[0x0B5]) % (hi - lo + 1) as u64) as usize,
+            _ => self.obstacles,
+        }
+    }
 }
 
 /// The per-step reward of SPEC section 5.
@@ -269,6 +291,7 @@ impl Default for WorldConfig {
             obstacles: 7,
             obstacle_radius: 0.17,
             obstacle_range: 1.3,
+            mixed_obstacles: Vec::new(),
         }
     }
 }
@@ -399,6 +422,19 @@ impl Config {
         positive("world.obstacle_radius", w.obstacle_radius)?;
         non_negative("world.obstacle_range", w.obstacle_range)?;
         check_obstacle_count("world.obstacles", w.obstacles)?;
+        match w.mixed_obstacles[..] {
+            [] => {}
+            [lo, hi] if lo >= 1 && lo <= hi && hi <= MAX_OBSTACLES => {}
+            _ => {
+                return invalid(
+                    "world.mixed_obstacles",
+                    format!(
+                        "must be empty or [min, max] with 1 <= min <= max <= {MAX_OBSTACLES}, got {:?}",
+                        w.mixed_obstacles
+                    ),
+                )
+            }
+        }
         inside_map("world.spawn_x", w.spawn_x, w.map_limit)?;
         inside_map("world.spawn_y_range", w.spawn_y_range, w.map_limit)?;
         inside_map("world.target_x", w.target_x, w.map_limit)?;
@@ -441,6 +477,12 @@ impl Config {
 
         if let Err((field, problem)) = self.model.validate() {
             return Err(ConfigError::Invalid { field, problem });
+        }
+        if self.model.kind == ModelKind::Mlp && !w.mixed_obstacles.is_empty() {
+            return invalid(
+                "world.mixed_obstacles",
+                "must be empty for the MLP baseline (it takes one obstacle count only)",
+            );
         }
         if self.model.kind == ModelKind::Mlp && self.model.mlp_obstacles != w.obstacles {
             return invalid(
@@ -593,6 +635,33 @@ mod tests {
         assert!(err.to_string().contains("16"), "{err}");
         assert!(Config::from_toml("[world]\nobstacles = 0\n").is_err());
         assert!(Config::from_toml("[world]\nobstacles = 16\n").is_ok());
+    }
+
+    #[test]
+    fn mixed_obstacle_counts_are_checked_by_name_and_drawn_within_the_range() {
+        for bad in ["[0, 5]", "[5, 3]", "[3, 17]", "[4]", "[1, 2, 3]"] {
+            let err = Config::from_toml(&format!("[world]\nmixed_obstacles = {bad}\n")).unwrap_err();
+            assert!(err.to_string().contains("world.mixed_obstacles"), "{bad}: {err}");
+        }
+        let c = Config::from_toml("[world]\nmixed_obstacles = [3, 13]\n").unwrap();
+        assert_eq!(c.world.max_obstacles(), 13);
+        let drawn: std::collections::BTreeSet<usize> =
+            (0..2000).map(|s| c.world.obstacles_of_episode(s)).collect();
+        assert_eq!(
+            drawn,
+            (3..=13).collect(),
+            "every count of the range, none outside"
+        );
+        assert_eq!(Config::default().world.obstacles_of_episode(9), 7);
+        let err =
+            Config::from_toml("[world]\nmixed_obstacles = [3, 13]\n[model]\nkind = \"mlp\"\n").unwrap_err();
+        assert!(err.to_string().contains("world.mixed_obstacles"), "{err}");
+        let err = Config::from_toml("[world]\nobstacles = 5\n[model]\nkind = \"mlp\"\n").unwrap_err();
+        assert!(err.to_string().contains("model.mlp_obstacles"), "{err}");
+        let err = Config::from_toml("[model]\nkind = \"mlp\"\nreadout = \"mean\"\n").unwrap_err();
+        assert!(err.to_string().contains("model.readout"), "{err}");
+        let c = Config::from_toml("[model]\nmodel = \"gat\"\nreadout = \"robot-target\"\n").unwrap();
+        assert_eq!(c.model.kind, ModelKind::Gat);
     }
 
     #[test]

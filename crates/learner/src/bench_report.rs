@@ -338,7 +338,7 @@ fn median(v: &[f64]) -> f64 {
 }
 
 /// `1234567.8` as `1,234,568`.
-fn thousands(x: f64) -> String {
+pub(crate) fn thousands(x: f64) -> String {
     if !x.is_finite() {
         return "n/a".into();
     }
@@ -357,7 +357,7 @@ fn thousands(x: f64) -> String {
 }
 
 /// The CPU model and the core count, as `/proc/cpuinfo` and the scheduler say.
-fn machine() -> String {
+pub(crate) fn machine() -> String {
     let model = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
         .and_then(|t| {

@@ -89,7 +89,7 @@ pub fn measure(
         .collect::<anyhow::Result<_>>()?;
     let result = (|| {
         let model = ActorCritic::new(&config.model)?;
-        let mut buffer = RolloutBuffer::new(config.ppo.n_envs, steps, config.world.obstacles + 2);
+        let mut buffer = RolloutBuffer::new(config.ppo.n_envs, steps, config.world.max_obstacles() + 2);
         // The warm-up iteration includes the actors' start.
         source.collect(&model, 0, &mut buffer)?;
         let (mut transitions, mut p50, mut wait) = (0usize, Vec::new(), 0.0);

@@ -17,6 +17,7 @@ pub mod loss;
 pub mod metrics;
 pub mod plot;
 pub mod ppo;
+pub mod results;
 pub mod rollout;
 pub mod shm_source;
 pub mod source;

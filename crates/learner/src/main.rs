@@ -105,6 +105,18 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Writes RESULTS.md and its plots from the experiments of scripts/reproduce.sh.
+    Results {
+        /// The folder of experiments (one sub-folder each, and apf.json).
+        #[arg(long)]
+        dir: PathBuf,
+        /// The markdown file to write.
+        #[arg(long, default_value = "RESULTS.md")]
+        out: PathBuf,
+        /// Folder of the PNG plots.
+        #[arg(long, default_value = "results/plots")]
+        plots: PathBuf,
+    },
     /// Writes BENCHMARKS.md and its plots from the measurements of scripts/bench.sh.
     BenchReport {
         /// The folder of measurements.
@@ -271,6 +283,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     }
                 }
             }
+            Ok(())
+        }
+        Command::Results { dir, out, plots } => {
+            learner::results::write_results(&dir, &out, &plots)?;
+            actor::say!("wrote {}", out.display());
             Ok(())
         }
         Command::BenchReport {

@@ -12,14 +12,14 @@ use crate::metrics::MetricsTable;
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 
 /// Mean, min and max across runs at each iteration all of them reached.
-struct Band {
-    x: Vec<f64>,
-    mean: Vec<f64>,
-    lo: Vec<f64>,
-    hi: Vec<f64>,
+pub(crate) struct Band {
+    pub(crate) x: Vec<f64>,
+    pub(crate) mean: Vec<f64>,
+    pub(crate) lo: Vec<f64>,
+    pub(crate) hi: Vec<f64>,
 }
 
-fn band(tables: &[MetricsTable], column: &str) -> anyhow::Result<Band> {
+pub(crate) fn band(tables: &[&MetricsTable], column: &str) -> anyhow::Result<Band> {
     let xs: Vec<Vec<f64>> = tables
         .iter()
         .map(|t| t.column("transitions"))
@@ -75,7 +75,7 @@ pub fn plot_runs(run_dirs: &[impl AsRef<Path>], out: &Path) -> anyhow::Result<()
         ("mean_return", "average episodic return"),
         ("success_rate", "success rate"),
     ]) {
-        let b = band(&tables, column)?;
+        let b = band(&tables.iter().collect::<Vec<_>>(), column)?;
         let x_max = tables[0]
             .column("transitions")?
             .last()

@@ -73,19 +73,26 @@ pub fn update(
         indices.shuffle(rng);
         for mb in indices.chunks(cfg.minibatch_size) {
             let phase = Instant::now();
-            buffer.gather_graphs(mb, &mut nodes, &mut attention);
-            let batch = GraphBatch::from_slices(&nodes, &attention, buffer.n_nodes)?;
-            let column = |v: Vec<f32>| Tensor::from_vec(v, mb.len(), &Device::Cpu);
-            let actions: Vec<f32> = mb.iter().flat_map(|&i| buffer.actions[i]).collect();
-            let actions = Tensor::from_vec(actions, (mb.len(), 2), &Device::Cpu)?;
-            let old_log_prob = column(mb.iter().map(|&i| buffer.log_probs[i]).collect())?;
+            // One batch per graph size (a single one unless the obstacle
+            // count is mixed); the minibatch's columns follow the same order.
+            let groups = buffer.size_groups(mb);
+            let order: Vec<usize> = groups.iter().flat_map(|(_, g)| g.iter().copied()).collect();
+            let mut batches = Vec::with_capacity(groups.len());
+            for (n, group) in &groups {
+                buffer.gather_graphs(group, *n, &mut nodes, &mut attention);
+                batches.push(GraphBatch::from_slices(&nodes, &attention, *n)?);
+            }
+            let column = |v: Vec<f32>| Tensor::from_vec(v, order.len(), &Device::Cpu);
+            let actions: Vec<f32> = order.iter().flat_map(|&i| buffer.actions[i]).collect();
+            let actions = Tensor::from_vec(actions, (order.len(), 2), &Device::Cpu)?;
+            let old_log_prob = column(order.iter().map(|&i| buffer.log_probs[i]).collect())?;
             let adv = column(normalize_advantages(
-                &mb.iter().map(|&i| advantages[i]).collect::<Vec<_>>(),
+                &order.iter().map(|&i| advantages[i]).collect::<Vec<_>>(),
             ))?;
-            let ret = column(mb.iter().map(|&i| returns[i]).collect())?;
+            let ret = column(order.iter().map(|&i| returns[i]).collect())?;
             let phase = lap(phase, &mut sums.times.batch_s);
 
-            let out = model.forward(&batch)?;
+            let out = model.forward_groups(&batches)?;
             let log_prob = model.log_prob(&out.mean, &actions)?;
             let entropy = model.entropy()?;
             let loss = minibatch_loss(

@@ -6,18 +6,22 @@ use shm_types::{ACTION_DIM, NODE_FEATURES};
 
 use crate::gae::{advantages, GaeStep};
 
-/// The transitions of `n_envs` segments of `n_steps` steps, each a graph of `n_nodes` nodes.
+/// The transitions of `n_envs` segments of `n_steps` steps, each a graph of
+/// at most `n_nodes` nodes (fewer where the obstacle count is mixed: a
+/// graph of `k` nodes fills the first `k * 6` and `k * k` values of its slot).
 #[derive(Debug, Clone)]
 pub struct RolloutBuffer {
     /// Environments.
     pub n_envs: usize,
     /// Steps per environment.
     pub n_steps: usize,
-    /// Nodes per graph.
+    /// Nodes of the largest graph: the size of each transition's slot.
     pub n_nodes: usize,
-    /// Node features, `N * 6` per transition.
+    /// Nodes of each transition's graph.
+    pub graph_nodes: Vec<usize>,
+    /// Node features, a slot of `n_nodes * 6` per transition.
     pub nodes: Vec<f32>,
-    /// Attention, `N * N` per transition.
+    /// Attention, a slot of `n_nodes * n_nodes` per transition.
     pub attention: Vec<f32>,
     /// The unclipped actions sampled.
     pub actions: Vec<[f32; ACTION_DIM]>,
@@ -48,6 +52,7 @@ impl RolloutBuffer {
             n_envs,
             n_steps,
             n_nodes,
+            graph_nodes: vec![n_nodes; len],
             nodes: vec![0.0; len * n_nodes * NODE_FEATURES],
             attention: vec![0.0; len * n_nodes * n_nodes],
             actions: vec![[0.0; ACTION_DIM]; len],
@@ -70,17 +75,25 @@ impl RolloutBuffer {
             .collect()
     }
 
-    /// One transition as it arrived in shared memory.
-    pub fn record_transition(&mut self, i: usize, t: &shm_types::Transition) {
-        let n = self.n_nodes;
-        let (nf, na) = (n * NODE_FEATURES, n * n);
-        for (dst, src) in self.nodes[i * nf..(i + 1) * nf]
+    /// One transition as it arrived in shared memory; fails if its graph
+    /// is larger than the buffer's slots.
+    pub fn record_transition(&mut self, i: usize, t: &shm_types::Transition) -> anyhow::Result<()> {
+        let n = t.n_obstacles as usize + 2;
+        anyhow::ensure!(
+            n <= self.n_nodes,
+            "a transition of {} obstacles reached a learner configured for at most {}",
+            t.n_obstacles,
+            self.n_nodes - 2
+        );
+        let (nf, na) = self.slot(i);
+        self.graph_nodes[i] = n;
+        for (dst, src) in self.nodes[nf..nf + n * NODE_FEATURES]
             .chunks_exact_mut(NODE_FEATURES)
             .zip(&t.nodes)
         {
             dst.copy_from_slice(src);
         }
-        for (dst, src) in self.attention[i * na..(i + 1) * na]
+        for (dst, src) in self.attention[na..na + n * n]
             .chunks_exact_mut(n)
             .zip(&t.attention)
         {
@@ -91,6 +104,13 @@ impl RolloutBuffer {
         self.values[i] = t.value;
         self.flags[i] = t.flags;
         self.record_outcome(i, t.reward, t.done(), t.truncation_value);
+        Ok(())
+    }
+
+    /// Where transition `i`'s node and attention slots start.
+    fn slot(&self, i: usize) -> (usize, usize) {
+        let n = self.n_nodes;
+        (i * n * NODE_FEATURES, i * n * n)
     }
 
     /// Number of transitions.
@@ -117,10 +137,12 @@ impl RolloutBuffer {
         log_prob: f32,
         value: f32,
     ) {
-        let (nf, na) = (self.n_nodes * NODE_FEATURES, self.n_nodes * self.n_nodes);
+        let n = obs.n_nodes();
+        let (nf, na) = self.slot(i);
+        self.graph_nodes[i] = n;
         obs.write_compact(
-            &mut self.nodes[i * nf..(i + 1) * nf],
-            &mut self.attention[i * na..(i + 1) * na],
+            &mut self.nodes[nf..nf + n * NODE_FEATURES],
+            &mut self.attention[na..na + n * n],
         );
         self.actions[i] = action;
         self.log_probs[i] = log_prob;
@@ -134,14 +156,40 @@ impl RolloutBuffer {
         self.truncation_values[i] = truncation_value;
     }
 
-    /// Node features and attention of the transitions `indices`, for a batch.
-    pub fn gather_graphs(&self, indices: &[usize], nodes: &mut Vec<f32>, attention: &mut Vec<f32>) {
-        let (nf, na) = (self.n_nodes * NODE_FEATURES, self.n_nodes * self.n_nodes);
+    /// The transitions `indices` split by graph size, smallest first, each
+    /// group in the order of `indices` (one group unless the count is mixed).
+    pub fn size_groups(&self, indices: &[usize]) -> Vec<(usize, Vec<usize>)> {
+        let mut sizes: Vec<usize> = indices.iter().map(|&i| self.graph_nodes[i]).collect();
+        sizes.sort_unstable();
+        sizes.dedup();
+        if sizes.len() == 1 {
+            return vec![(sizes[0], indices.to_vec())];
+        }
+        sizes
+            .into_iter()
+            .map(|n| {
+                (
+                    n,
+                    indices
+                        .iter()
+                        .copied()
+                        .filter(|&i| self.graph_nodes[i] == n)
+                        .collect(),
+                )
+            })
+            .collect()
+    }
+
+    /// Node features and attention of the transitions `indices`, all graphs
+    /// of `n` nodes, for a batch.
+    pub fn gather_graphs(&self, indices: &[usize], n: usize, nodes: &mut Vec<f32>, attention: &mut Vec<f32>) {
         nodes.clear();
         attention.clear();
         for &i in indices {
-            nodes.extend_from_slice(&self.nodes[i * nf..(i + 1) * nf]);
-            attention.extend_from_slice(&self.attention[i * na..(i + 1) * na]);
+            debug_assert_eq!(self.graph_nodes[i], n);
+            let (nf, na) = self.slot(i);
+            nodes.extend_from_slice(&self.nodes[nf..nf + n * NODE_FEATURES]);
+            attention.extend_from_slice(&self.attention[na..na + n * n]);
         }
     }
 
@@ -193,6 +241,28 @@ mod tests {
         let r = [1.0, 2.0, 3.0, 4.0];
         assert!((explained_variance(&r, &r) - 1.0).abs() < 1e-6);
         assert!(explained_variance(&[2.5; 4], &r).abs() < 1e-6);
+    }
+
+    #[test]
+    fn minibatches_split_by_graph_size_keeping_their_order() {
+        let mut b = RolloutBuffer::new(1, 6, 9);
+        b.graph_nodes = vec![5, 9, 5, 7, 9, 5];
+        assert_eq!(
+            b.size_groups(&[5, 4, 3, 2, 1, 0]),
+            vec![(5, vec![5, 2, 0]), (7, vec![3]), (9, vec![4, 1])]
+        );
+        assert_eq!(b.size_groups(&[2, 0]), vec![(5, vec![2, 0])]);
+        let mut t = shm_types::Transition::ZERO;
+        t.n_obstacles = 8;
+        assert!(b.record_transition(0, &t).is_err(), "larger than the slots");
+        t.n_obstacles = 3;
+        t.nodes[4][0] = 2.5;
+        t.attention[4][1] = 0.5;
+        b.record_transition(0, &t).unwrap();
+        let (mut nodes, mut att) = (Vec::new(), Vec::new());
+        b.gather_graphs(&[0], 5, &mut nodes, &mut att);
+        assert_eq!((nodes.len(), att.len()), (30, 25));
+        assert_eq!((nodes[4 * 6], att[4 * 5 + 1]), (2.5, 0.5));
     }
 
     #[test]

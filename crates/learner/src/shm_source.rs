@@ -196,7 +196,7 @@ impl TransitionSource for ShmSource {
                 for (j, t) in chunk.valid().iter().enumerate() {
                     let step = seq * CHUNK_CAPACITY + j;
                     if step < self.n_steps {
-                        buffer.record_transition(buffer.index(env, step), t);
+                        buffer.record_transition(buffer.index(env, step), t)?;
                     }
                 }
                 received[env][seq] = true;

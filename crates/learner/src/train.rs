@@ -200,7 +200,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
     );
     bar.set_position(run.state.iteration as u64);
 
-    let n_nodes = config.world.obstacles + 2;
+    let n_nodes = config.world.max_obstacles() + 2;
     let mut buffer = RolloutBuffer::new(config.ppo.n_envs, config.ppo.n_steps, n_nodes);
     while run.state.iteration < last {
         let started = Instant::now();

@@ -279,3 +279,40 @@ fn ppo_learns_on_the_smoke_config() {
     assert!(*success.last().unwrap() > 0.1, "success {:?}", success.last());
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn a_mixed_size_run_trains_on_several_graph_sizes_and_transfers() {
+    let dir = temp_dir("mixed");
+    let config = dir.join("mixed.toml");
+    std::fs::write(
+        &config,
+        "[world]\nobstacles = 7\nmixed_obstacles = [3, 13]\nmax_steps = 60\n[ppo]\nn_envs = 6\nn_steps = 128\n\
+         minibatch_size = 256\nepochs = 2\ntarget_kl = 0.05\niterations = 2\n[run]\nseed = 2\n",
+    )
+    .unwrap();
+    let run = dir.join("run");
+    ok(&learner(&[
+        "train",
+        "--config",
+        config.to_str().unwrap(),
+        "--run-dir",
+        run.to_str().unwrap(),
+        "--no-progress",
+    ]));
+    let rows = metrics_without_timing(&run);
+    assert_eq!(rows.len(), 2);
+    let log = std::fs::read_to_string(run.join("train.log")).unwrap();
+    assert!(
+        log.contains("mixed_obstacles = [\n    3,\n    13,\n]") || log.contains("mixed_obstacles = [3, 13]"),
+        "{log}"
+    );
+    // The policy of a mixed run acts on any obstacle count.
+    let out = Command::new(actor_bin())
+        .args(["eval", "--policy"])
+        .arg(run.join("checkpoints/latest.safetensors"))
+        .args(["--obstacles", "3,13", "--episodes", "2", "--json"])
+        .output()
+        .unwrap();
+    let text = ok(&out);
+    assert!(text.contains("\"obstacles\": 13"), "{text}");
+}

@@ -89,6 +89,19 @@ impl ActorCritic {
         self.heads(&self.encoder.forward(batch)?)
     }
 
+    /// Action means and values of several batches (of different graph
+    /// sizes), concatenated in order: the heads run once on all of them.
+    pub fn forward_groups(&self, batches: &[GraphBatch]) -> Result<PolicyOutput> {
+        if let [batch] = batches {
+            return self.forward(batch);
+        }
+        let features = batches
+            .iter()
+            .map(|b| self.encoder.forward(b))
+            .collect::<Result<Vec<_>>>()?;
+        self.heads(&Tensor::cat(&features, 0)?)
+    }
+
     /// The policy and value heads on the encoder's output.
     pub fn heads(&self, features: &Tensor) -> Result<PolicyOutput> {
         let mean = run_mlp(&self.policy_head, features)?;

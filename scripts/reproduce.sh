@@ -1,0 +1,135 @@
+#!/usr/bin/env bash
+# Reruns the paper's experiments: trains every model (the paper's config,
+# K seeds, one budget for all), evaluates each trained model's size transfer
+# (3-13 obstacles, fixed evaluation seeds) beside APF, runs the readout and
+# embedding-size studies and the mixed-size training, and writes RESULTS.md
+# with its plots. Rerun it to resume: finished runs and evaluations are kept.
+#
+#   scripts/reproduce.sh [--quick] [--seeds K] [--models LIST] [--out DIR]
+#                        [--budget ITERATIONS] [--jobs J] [--no-studies]
+#
+#   --quick          a short check (1 seed, 2 short iterations, 10 episodes), minutes
+#   --seeds K        seeds per model (default 2)
+#   --models LIST    comma-separated models (default: all eight; see configs/paper.toml)
+#   --out DIR        where RESULTS.md, results/ and runs/ go (default: the repository)
+#   --budget N       iterations per run (default 300, the paper's; the same for every run)
+#   --jobs J         trainings in parallel (default: nproc)
+#   --no-studies     only the models: no readout / embedding studies, no mixed-size training
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+quick=0
+seeds=2
+models="fam-hgnn,hgnn,rgcn,fam-rgcn,gcn,fam-gcn,gat,mlp"
+out="$root"
+budget=300
+jobs="$(nproc)"
+studies=1
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --quick) quick=1; shift ;;
+    --seeds) seeds="$2"; shift 2 ;;
+    --models) models="$2"; shift 2 ;;
+    --out) out="$2"; shift 2 ;;
+    --budget) budget="$2"; shift 2 ;;
+    --jobs) jobs="$2"; shift 2 ;;
+    --no-studies) studies=0; shift ;;
+    -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
+    *) echo "reproduce.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
+  esac
+done
+for v in "$seeds" "$budget" "$jobs"; do
+  case "$v" in ''|*[!0-9]*|0) echo "reproduce.sh: --seeds, --budget and --jobs must be positive numbers" >&2; exit 2 ;; esac
+done
+episodes=100
+if [ "$quick" = 1 ]; then
+  seeds=1 budget=2 episodes=10
+fi
+mkdir -p "$out"
+out="$(cd "$out" && pwd)"
+runs="$out/runs/reproduce"
+exp="$out/results/experiments"
+mkdir -p "$runs" "$exp"
+
+if [ -z "${FAM_HGNN_BIN:-}" ]; then
+  cargo build --release --quiet --manifest-path "$root/Cargo.toml" -p learner -p actor
+fi
+bin="${FAM_HGNN_BIN:-$root/target/release}"
+say() { echo "reproduce.sh: $*" >&2; }
+
+# A run's config: configs/paper.toml with the lines of one experiment changed.
+#   config NAME MODEL SEED [READOUT] [HEADS] [MIXED]
+config() {
+  local name="$1" model="$2" seed="$3" readout="${4:-eq19}" heads="${5:-[64]}" mixed="${6:-[]}"
+  local path="$runs/$name.toml"
+  sed -e "s|^kind = .*|kind = \"$model\"\nreadout = \"$readout\"|" \
+      -e "s|^head_sizes = .*|head_sizes = $heads|" \
+      -e "s|^init_seed = .*|init_seed = $seed|" \
+      -e "s|^seed = .*|seed = $seed|" \
+      "$root/configs/paper.toml" > "$path"
+  if [ "$mixed" != "[]" ]; then
+    sed -i -e "s|^obstacles = 7 .*|obstacles = 7\nmixed_obstacles = $mixed|" "$path"
+  fi
+  if [ "$quick" = 1 ]; then
+    sed -i -e "s|^n_steps = .*|n_steps = 1024|" "$path"
+  fi
+  printf '{"name": "%s", "model": "%s", "seed": %s, "readout": "%s", "head_sizes": %s, "mixed_obstacles": %s, "budget": %s, "episodes": %s, "quick": %s}\n' \
+    "$name" "$model" "$seed" "$readout" "$heads" "$mixed" "$budget" "$episodes" "$quick" > "$runs/$name.json"
+  echo "$name"
+}
+
+# Every experiment, one name per line.
+experiments() {
+  local s
+  for ((s = 0; s < seeds; s++)); do
+    for m in ${models//,/ }; do config "$m-s$s" "$m" "$s"; done
+  done
+  [ "$studies" = 1 ] || return 0
+  # The sensitivity studies (FAM-HGNN, seed 0) and the mixed-size training.
+  for r in robot-target mean max min; do config "fam-hgnn-readout-$r-s0" fam-hgnn 0 "$r"; done
+  for h in "[32]" "[128]" "[64, 64]"; do
+    local tag="${h//[\[\] ]/}"
+    config "fam-hgnn-heads-${tag//,/x}-s0" fam-hgnn 0 eq19 "$h"
+  done
+  for ((s = 0; s < seeds; s++)); do config "fam-hgnn-mixed-s$s" fam-hgnn "$s" eq19 "[64]" "[3, 13]"; done
+}
+
+# Trains one experiment up to the budget (resuming), then evaluates it.
+run_one() {
+  local name="$1" dir="$runs/$1" done_dir="$exp/$1"
+  local log="$runs/$name.log"
+  local resume=()
+  [ -f "$dir/checkpoints/latest.safetensors" ] && resume=(--resume)
+  if [ "${#resume[@]}" = 1 ]; then
+    "$bin/learner" train --run-dir "$dir" --resume --stop-after "$budget" --no-progress >> "$log" 2>&1
+  else
+    "$bin/learner" train --config "$runs/$name.toml" --run-dir "$dir" --stop-after "$budget" --no-progress >> "$log" 2>&1
+  fi || { say "training $name failed; see $log"; return 1; }
+  mkdir -p "$done_dir"
+  cp "$dir/metrics.csv" "$done_dir/metrics.csv"
+  cp "$runs/$name.json" "$done_dir/info.json"
+  local counts="3,5,7,9,11,13"
+  grep -q '"model": "mlp"' "$runs/$name.json" && counts="7"
+  if [ ! -f "$done_dir/transfer.json" ] || [ "$dir/checkpoints/latest.safetensors" -nt "$done_dir/transfer.json" ]; then
+    "$bin/actor" eval --policy "$dir/checkpoints/latest.safetensors" --obstacles "$counts" \
+      --episodes "$episodes" --json > "$done_dir/transfer.json.tmp" 2>> "$log" \
+      || { say "evaluating $name failed; see $log"; return 1; }
+    mv "$done_dir/transfer.json.tmp" "$done_dir/transfer.json"
+  fi
+  say "$name: done ($(tail -n 1 "$dir/metrics.csv" | cut -d, -f1) iterations)"
+}
+export -f run_one say
+export runs exp bin budget episodes
+
+names="$(experiments)"
+total="$(echo "$names" | wc -l)"
+say "$total runs, budget $budget iterations each, $jobs at a time; runs in $runs"
+echo "$names" | xargs -P "$jobs" -I{} bash -c 'run_one "$@"' _ {}
+
+say "APF, the learning-free baseline"
+if [ ! -f "$exp/apf.json" ]; then
+  "$bin/actor" eval --policy apf --obstacles 3,5,7,9,11,13 --episodes "$episodes" --json > "$exp/apf.json.tmp"
+  mv "$exp/apf.json.tmp" "$exp/apf.json"
+fi
+
+"$bin/learner" results --dir "$exp" --out "$out/RESULTS.md" --plots "$out/results/plots"
+say "wrote $out/RESULTS.md"
