@@ -1,0 +1,58 @@
+//! `scripts/reproduce.sh --quick` as a user runs it: every model and study
+//! trained, evaluated and written up, into the folder given and nowhere else.
+
+use e2e::{bin_dir, root, temp_dir};
+
+#[test]
+fn reproduce_quick_writes_a_complete_results_file_into_its_folder_only() {
+    let committed = std::fs::read(root().join("RESULTS.md")).ok();
+    let dir = temp_dir("reproduce");
+    let status = std::process::Command::new("bash")
+        .arg(root().join("scripts/reproduce.sh"))
+        .args(["--quick", "--out", dir.to_str().unwrap()])
+        .env("FAM_HGNN_BIN", bin_dir())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let md = std::fs::read_to_string(dir.join("RESULTS.md")).unwrap();
+    for needle in [
+        "## Size transfer",
+        "| fam-hgnn | 1 |",
+        "| hgnn | 1 |",
+        "| rgcn | 1 |",
+        "| fam-rgcn | 1 |",
+        "| gcn | 1 |",
+        "| fam-gcn | 1 |",
+        "| gat | 1 |",
+        "| mlp | 1 |",
+        "| APF (no learning) |",
+        "## The FAM ablation",
+        "## The readout",
+        "## The embedding size",
+        "mixed-size training",
+        "## Against the paper's claims",
+        "A quick run",
+    ] {
+        assert!(md.contains(needle), "no `{needle}` in:\n{md}");
+    }
+    for png in ["training.png", "ablation.png", "readout.png", "embedding.png"] {
+        let bytes = std::fs::read(dir.join("results/plots").join(png)).unwrap();
+        assert!(bytes.starts_with(b"\x89PNG"), "{png} is no PNG");
+    }
+    assert_eq!(
+        std::fs::read(root().join("RESULTS.md")).ok(),
+        committed,
+        "the committed RESULTS.md was left alone"
+    );
+    // A rerun resumes: nothing is trained again, the report is rewritten.
+    let status = std::process::Command::new("bash")
+        .arg(root().join("scripts/reproduce.sh"))
+        .args(["--quick", "--out", dir.to_str().unwrap()])
+        .env("FAM_HGNN_BIN", bin_dir())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let log = std::fs::read_to_string(dir.join("runs/reproduce/fam-hgnn-s0/train.log")).unwrap();
+    assert_eq!(log.matches("stopped after iteration 2").count(), 2, "{log}");
+    assert_eq!(log.matches("new run").count(), 1, "{log}");
+}
