@@ -58,6 +58,11 @@ done
 say "[2/5] transport latency, iceoryx2 and a Unix socket (10,000 messages each)"
 record transport "learner bench-transport --messages 10000 --actors $cores --json"
 "$bin/learner" bench-transport --messages 10000 --actors "$cores" --json > "$work/transport.json"
+# The same with every process on one core: no cross-core wake-up, so the copy's cost shows.
+if command -v taskset > /dev/null; then
+  record transport_one_core "taskset -c 0 learner bench-transport --messages 10000 --actors $cores --json"
+  taskset -c 0 "$bin/learner" bench-transport --messages 10000 --actors "$cores" --json > "$work/transport-one-core.json"
+fi
 
 say "[3/5] collection throughput, actors $collect_actors x environments $collect_envs"
 record collect "learner bench-collect --actors $collect_actors --envs $collect_envs --steps $collect_steps --iterations $collect_iters --json"

@@ -91,8 +91,9 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
     let t: Value = read_json(&dir.join("transport.json"))?;
     writeln!(
         md,
-        "## 2. Transport latency, one way\n\nCommand: `{}`\n",
-        cmd("transport")
+        "## 2. Transport latency, one way\n\nCommands: `{}`; `{}`\n",
+        cmd("transport"),
+        cmd("transport_one_core")
     )?;
     writeln!(
         md,
@@ -100,48 +101,66 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
          learner holding it after its WaitSet woke up; the weights ({} bytes of parameters) from the learner's \
          `send` to each of {} actors holding them. Each message is acknowledged before the next goes out. The \
          socket baseline serialises the same payload (its bytes, the cheapest serialisation), writes it \
-         through a Unix-domain socket and deserialises it into the struct on arrival. Processes unpinned. \
-         Microseconds:\n",
+         through a Unix-domain socket and deserialises it into the struct on arrival. Microseconds:\n",
         num(&t, "chunk_bytes")?,
         num(&t, "weights_bytes")?,
         num(&t, "actors")?
     )?;
     writeln!(
         md,
-        "| message | transport | p50 | p90 | p99 | p99.9 | max | messages |"
+        "| message | transport | placement | p50 | p90 | p99 | p99.9 | max | messages |"
     )?;
-    writeln!(md, "|---|---|---:|---:|---:|---:|---:|---:|")?;
+    writeln!(md, "|---|---|---|---:|---:|---:|---:|---:|---:|")?;
+    let one_core: Option<Value> = read_json(&dir.join("transport-one-core.json")).ok();
+    let placements: Vec<(&str, &Value)> = std::iter::once(("unpinned", &t))
+        .chain(one_core.as_ref().map(|v| ("one core", v)))
+        .collect();
     let mut series = Vec::new();
-    for what in ["chunk", "weights"] {
-        for (via, label) in [("iceoryx2", "iceoryx2"), ("uds", "Unix socket")] {
-            let p = &t[what][via];
-            let q: Vec<f64> = ["p50_us", "p90_us", "p99_us", "p999_us", "max_us"]
-                .iter()
-                .map(|k| num(p, k))
-                .collect::<anyhow::Result<_>>()?;
-            writeln!(
-                md,
-                "| {what} | {label} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} |",
-                q[0],
-                q[1],
-                q[2],
-                q[3],
-                q[4],
-                num(p, "count")?
-            )?;
-            series.push((format!("{what}, {label}"), q));
+    for (placement, t) in &placements {
+        for what in ["chunk", "weights"] {
+            for (via, label) in [("iceoryx2", "iceoryx2"), ("uds", "Unix socket")] {
+                let p = &t[what][via];
+                let q: Vec<f64> = ["p50_us", "p90_us", "p99_us", "p999_us", "max_us"]
+                    .iter()
+                    .map(|k| num(p, k))
+                    .collect::<anyhow::Result<_>>()?;
+                writeln!(
+                    md,
+                    "| {what} | {label} | {placement} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} |",
+                    q[0],
+                    q[1],
+                    q[2],
+                    q[3],
+                    q[4],
+                    num(p, "count")?
+                )?;
+                series.push((format!("{what}, {label}, {placement}"), q));
+            }
         }
     }
-    for what in ["chunk", "weights"] {
-        let ratio =
-            |k: &str| -> anyhow::Result<f64> { Ok(num(&t[what]["uds"], k)? / num(&t[what]["iceoryx2"], k)?) };
-        writeln!(
-            md,
-            "\n{what}: the socket takes {:.1}x iceoryx2's time at the median, {:.1}x at p99.",
-            ratio("p50_us")?,
-            ratio("p99_us")?
-        )?;
+    writeln!(md)?;
+    for (placement, t) in &placements {
+        for what in ["chunk", "weights"] {
+            let ratio = |k: &str| -> anyhow::Result<f64> {
+                Ok(num(&t[what]["uds"], k)? / num(&t[what]["iceoryx2"], k)?)
+            };
+            writeln!(
+                md,
+                "- {what}, {placement}: the socket takes {:.1}x iceoryx2's time at the median, {:.1}x at p99.",
+                ratio("p50_us")?,
+                ratio("p99_us")?
+            )?;
+        }
     }
+    writeln!(
+        md,
+        "\nUnpinned, the sender and the receiver usually run on different cores, and a wake-up across cores \
+         costs tens of microseconds on this virtual machine (`../shared/notes/iceoryx2.md`), for both \
+         transports alike. On one core (`taskset -c 0`) the wake-up is cheap and what remains is the transport \
+         itself: for the 450 KB chunk, the socket's copies against iceoryx2 handing over an offset. The \
+         weights travel the socket small ({} bytes: only the valid parameters), so there the two are close.",
+        num(&t, "weights_bytes")?
+    )?;
     let latency_png = plots.join("latency.png");
     plot_latency(&latency_png, &series)?;
     writeln!(md, "\n![latency percentiles]({})\n", rel(&latency_png))?;
@@ -371,11 +390,15 @@ pub(crate) fn machine() -> String {
     format!("{cores} cores of an {model}")
 }
 
-const COLORS: [RGBColor; 4] = [
+const COLORS: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
     RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
 ];
 
 fn plot_latency(out: &Path, series: &[(String, Vec<f64>)]) -> anyhow::Result<()> {

@@ -99,9 +99,17 @@ fn mean(v: &[f64]) -> f64 {
 /// Writes `out` and its plots (into `plots`) from the experiments in `dir`.
 pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()> {
     let mut experiments = Vec::new();
+    let mut unfinished = Vec::new();
     for entry in std::fs::read_dir(dir).with_context(|| format!("cannot list {}", dir.display()))? {
         let path = entry?.path();
         if !path.join("info.json").exists() {
+            continue;
+        }
+        if !path.join("transfer.json").exists() {
+            unfinished.push(
+                path.file_name()
+                    .map_or(String::new(), |n| n.to_string_lossy().into_owned()),
+            );
             continue;
         }
         let info: Info = serde_json::from_str(&std::fs::read_to_string(path.join("info.json"))?)
@@ -469,6 +477,13 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
             )?;
         }
     }
+    writeln!(
+        md,
+        "- With {} evaluation episodes a success rate's standard error is up to {:.0} points: smaller gaps \
+         between two models are within noise.",
+        first.episodes,
+        100.0 * (0.25 / first.episodes.max(1) as f64).sqrt()
+    )?;
     if budget < 300 {
         writeln!(
             md,
@@ -476,7 +491,20 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
              training."
         )?;
     }
+    if !unfinished.is_empty() {
+        unfinished.sort();
+        writeln!(
+            md,
+            "- Not evaluated yet, left out above: {}.",
+            unfinished.join(", ")
+        )?;
+    }
     writeln!(md, "\n## Runs\n")?;
+    writeln!(
+        md,
+        "Wall time of each run's training (`wall_s` of its last row); runs went in parallel, one per core, so \
+         each time includes the contention of its neighbours.\n"
+    )?;
     writeln!(md, "| run | iterations | transitions | wall time |")?;
     writeln!(md, "|---|---:|---:|---:|")?;
     for e in &experiments {
