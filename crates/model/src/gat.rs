@@ -132,10 +132,13 @@ impl GatLayer {
 /// with a hand-written backward for all three.
 #[derive(Default)]
 struct GatAttention {
-    /// The forward pass's `(alpha, e)` of every graph, for the backward of the
+    /// The forward pass's attention of every graph, for the backward of the
     /// same application (each application builds its own op).
-    cache: std::sync::Mutex<Option<Vec<(Vec<f32>, Vec<f32>)>>>,
+    cache: std::sync::Mutex<Option<Vec<GraphAttention>>>,
 }
+
+/// One graph's `(alpha, e)`, as [`gat_alpha`] returns them.
+type GraphAttention = (Vec<f32>, Vec<f32>);
 
 /// The attention of one graph: `alpha[(v * n + u) * h + k]` and the raw
 /// scores `e` (for the LeakyReLU's slope in the backward).
