@@ -18,6 +18,7 @@ use plotters::style::{register_font, FontStyle};
 use serde_json::Value;
 
 use crate::metrics::MetricsTable;
+use crate::plot::PALETTE;
 
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 
@@ -390,17 +391,6 @@ pub(crate) fn machine() -> String {
     format!("{cores} cores of an {model}")
 }
 
-const COLORS: [RGBColor; 8] = [
-    RGBColor(31, 119, 180),
-    RGBColor(255, 127, 14),
-    RGBColor(44, 160, 44),
-    RGBColor(214, 39, 40),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-    RGBColor(227, 119, 194),
-    RGBColor(127, 127, 127),
-];
-
 fn plot_latency(out: &Path, series: &[(String, Vec<f64>)]) -> anyhow::Result<()> {
     let root = BitMapBackend::new(out, (820, 480)).into_drawing_area();
     root.fill(&WHITE)?;
@@ -434,7 +424,7 @@ fn plot_latency(out: &Path, series: &[(String, Vec<f64>)]) -> anyhow::Result<()>
         .label_style(("sans-serif", 13))
         .draw()?;
     for (k, (name, q)) in series.iter().enumerate() {
-        let color = COLORS[k % COLORS.len()];
+        let color = PALETTE[k % PALETTE.len()];
         let pts: Vec<(f64, f64)> = q
             .iter()
             .enumerate()
@@ -478,7 +468,7 @@ fn plot_scaling(out: &Path, curves: &BTreeMap<u64, Vec<(f64, f64)>>) -> anyhow::
         .label_style(("sans-serif", 13))
         .draw()?;
     for (k, (envs, pts)) in curves.iter().enumerate() {
-        let color = COLORS[k % COLORS.len()];
+        let color = PALETTE[k % PALETTE.len()];
         let mut pts = pts.clone();
         pts.sort_by(|a, b| a.0.total_cmp(&b.0));
         chart

@@ -11,6 +11,18 @@ use crate::metrics::MetricsTable;
 
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 
+/// The colours of the plots' series, in order (matplotlib's first eight).
+pub(crate) const PALETTE: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+];
+
 /// Mean, min and max across runs at each iteration all of them reached.
 pub(crate) struct Band {
     pub(crate) x: Vec<f64>,

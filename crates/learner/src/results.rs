@@ -19,6 +19,7 @@ use serde::Deserialize;
 use serde_json::Value;
 
 use crate::metrics::MetricsTable;
+use crate::plot::PALETTE;
 
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 
@@ -520,17 +521,6 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
     std::fs::write(out, md).with_context(|| format!("cannot write {}", out.display()))?;
     Ok(())
 }
-
-const PALETTE: [RGBColor; 8] = [
-    RGBColor(31, 119, 180),
-    RGBColor(255, 127, 14),
-    RGBColor(44, 160, 44),
-    RGBColor(214, 39, 40),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-    RGBColor(227, 119, 194),
-    RGBColor(127, 127, 127),
-];
 
 /// Return and success against transitions, one coloured mean line and
 /// min-max band per series.
