@@ -40,22 +40,13 @@ pub const COLUMNS: [&str; 26] = [
     "chunk_p99_us",
 ];
 
-/// The columns that depend on the machine's speed, not on the computation
-/// (the last four are NaN for the in-process source).
-pub const TIMING_COLUMNS: [&str; 12] = [
-    "collect_s",
-    "update_s",
-    "transitions_per_s",
-    "wall_s",
-    "batch_s",
-    "forward_s",
-    "backward_s",
-    "optimizer_s",
-    "publish_s",
-    "actor_wait_s",
-    "chunk_p50_us",
-    "chunk_p99_us",
-];
+/// The columns that depend on the machine's speed, not on the computation:
+/// every column from `collect_s` on (the last four are NaN for the
+/// in-process source).
+pub const TIMING_COLUMNS: &[&str] = COLUMNS.split_at(FIRST_TIMING_COLUMN).1;
+
+/// Where the timing columns start in [`COLUMNS`].
+const FIRST_TIMING_COLUMN: usize = 14;
 
 /// One iteration's figures.
 #[derive(Debug, Clone, PartialEq)]
@@ -272,5 +263,18 @@ impl MetricsTable {
             .iter()
             .map(|r| r.get(k).copied().unwrap_or(f64::NAN))
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_timing_columns_are_the_tail_from_collect_s_on() {
+        assert_eq!(TIMING_COLUMNS.first(), Some(&"collect_s"));
+        assert_eq!(TIMING_COLUMNS.last(), Some(&"chunk_p99_us"));
+        assert_eq!(TIMING_COLUMNS.len(), 12);
+        assert!(COLUMNS[..FIRST_TIMING_COLUMN].iter().all(|c| !c.ends_with("_s")));
     }
 }
