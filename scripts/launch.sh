@@ -96,6 +96,6 @@ for p in "${pids[@]:1}"; do
   kill -TERM "$p" 2>/dev/null || true
   wait "$p" 2>/dev/null || true
 done
-"$bin/actor" cleanup >/dev/null 2>&1 || true
+"$bin/actor" cleanup --run "$run_id" >/dev/null 2>&1 || true
 echo "launch.sh: learner exited with status $status; run directory $run_dir"
 exit "$status"

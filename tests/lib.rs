@@ -87,6 +87,16 @@ pub fn assert_run_gone(run: &str) {
     actor::transport::quiet_logging();
     let left = actor::transport::run_nodes(run).unwrap();
     assert!(left.is_empty(), "run {run} left nodes behind: {left:?}");
+    let prefix = actor::transport::domain_prefix(run);
+    let files: Vec<String> = std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(&prefix))
+                .collect()
+        })
+        .unwrap_or_default();
+    assert!(files.is_empty(), "run {run} left files in /dev/shm: {files:?}");
 }
 
 /// A small config: `iterations` iterations of `n_envs x n_steps`.

@@ -93,8 +93,12 @@ enum Command {
         #[arg(long, hide = true)]
         layout_version: Option<u32>,
     },
-    /// Removes what dead processes left in shared memory (any run).
-    Cleanup,
+    /// Removes what the dead processes of a run left in shared memory.
+    Cleanup {
+        /// The run id (launch.sh prints it).
+        #[arg(long)]
+        run: String,
+    },
     /// Draws one episode as an SVG.
     Render {
         /// `apf`, or the path of a trained checkpoint.
@@ -210,9 +214,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let r = actor::actor_process::run_actor(&config, &opts);
             actor::actor_process::in_actor(r, &opts)?;
         }
-        Command::Cleanup => {
-            let removed = actor::transport::cleanup_dead_nodes()?;
-            actor::say!("actor cleanup: removed the resources of {removed} dead processes");
+        Command::Cleanup { run } => {
+            actor::actor_process::check_run_id(&run)?;
+            let removed = actor::transport::cleanup_run(&run)?;
+            actor::say!("actor cleanup: removed the resources of {removed} dead processes of run {run}");
         }
         Command::Render {
             policy,

@@ -14,6 +14,12 @@
 //! `fam-hgnn/<run>/actor-<k>`: a node's liveness is how a process learns of
 //! another's death, and the stale resources of dead nodes are removed by
 //! whoever finds them.
+//!
+//! Each run is also its own iceoryx2 domain (a file prefix of its own, see
+//! [`domain`]): iceoryx2 keeps one persistent segment per domain (its node
+//! counter) that no process owns, and the run's last process to leave
+//! removes it with everything else ([`RunNode`]), so nothing of a run stays
+//! in `/dev/shm`.
 
 use anyhow::Context;
 use iceoryx2::node::NodeView;
@@ -65,6 +71,26 @@ impl Sizing {
     }
 }
 
+/// The file prefix of a run's iceoryx2 domain: `iox2_` and a hash of the
+/// run id (short, so that socket paths stay within their limit).
+pub fn domain_prefix(run: &str) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for byte in run.bytes() {
+        h ^= byte as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("iox2_{:012x}_", h & 0xffff_ffff_ffff)
+}
+
+/// The iceoryx2 config of a run: the defaults in the run's own domain.
+pub fn domain(run: &str) -> anyhow::Result<iceoryx2::config::Config> {
+    let prefix = domain_prefix(run);
+    let mut config = iceoryx2::config::Config::default();
+    config.global.prefix = iceoryx2::prelude::FileName::new(prefix.as_bytes())
+        .map_err(|e| anyhow::anyhow!("`{prefix}` is no valid iceoryx2 prefix: {e:?}"))?;
+    Ok(config)
+}
+
 /// `fam-hgnn/<run>/<what>`.
 pub fn name(run: &str, what: &str) -> anyhow::Result<ServiceName> {
     let full = format!("fam-hgnn/{run}/{what}");
@@ -77,21 +103,72 @@ pub fn quiet_logging() {
     set_log_level(LogLevel::Error);
 }
 
+/// The node of one process of a run: its ports live as long as it does, and
+/// when the run's last process drops its node, the run's domain goes too.
+pub struct RunNode {
+    node: Option<Node<Ipc>>,
+    run: String,
+}
+
+impl std::ops::Deref for RunNode {
+    type Target = Node<Ipc>;
+    fn deref(&self) -> &Node<Ipc> {
+        self.node.as_ref().expect("present until drop")
+    }
+}
+
+impl Drop for RunNode {
+    fn drop(&mut self) {
+        drop(self.node.take());
+        let _ = leave_domain(&self.run);
+    }
+}
+
 /// The node of one process of a run, with Ctrl-C and SIGTERM turned into
 /// termination requests that every WaitSet reports.
-pub fn node(run: &str, role: &str) -> anyhow::Result<Node<Ipc>> {
+pub fn node(run: &str, role: &str) -> anyhow::Result<RunNode> {
     let full = format!("fam-hgnn/{run}/{role}");
     let node_name =
         NodeName::new(&full).map_err(|e| anyhow::anyhow!("`{full}` is no valid node name: {e:?}"))?;
     quiet_logging();
     let node = NodeBuilder::new()
         .name(&node_name)
+        .config(&domain(run)?)
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<Ipc>()
         .map_err(|e| anyhow::anyhow!("cannot create the iceoryx2 node {full}: {e:?}"))?;
-    // Whatever dead processes left behind, of this run or another.
+    // Whatever dead processes of the run left behind.
     let _ = node.try_cleanup_dead_nodes();
-    Ok(node)
+    Ok(RunNode {
+        node: Some(node),
+        run: run.to_string(),
+    })
+}
+
+/// Removes the stale resources of the run's dead nodes and, if no node of
+/// the run is left (alive, being created or unreadable), the domain's own
+/// segment: the run is over. Returns whether the domain is gone.
+pub fn leave_domain(run: &str) -> anyhow::Result<bool> {
+    let config = domain(run)?;
+    let mut others = false;
+    Node::<Ipc>::list(&config, |node| {
+        match node {
+            NodeState::Dead(view) => {
+                let _ = view.try_remove_stale_resources();
+            }
+            NodeState::Alive(_) | NodeState::Inaccessible(_) | NodeState::Undefined(_) => others = true,
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow::anyhow!("cannot list the iceoryx2 nodes of run {run}: {e:?}"))?;
+    if others {
+        return Ok(false);
+    }
+    // SAFETY: no process of the run is left in its domain (checked just
+    // above), and no other run shares the domain.
+    unsafe { iceoryx2::testing::remove_global_mgmt_segment::<Ipc>(&config) }
+        .map_err(|e| anyhow::anyhow!("cannot remove the iceoryx2 domain of run {run}: {e:?}"))?;
+    Ok(true)
 }
 
 /// The trajectory-chunk service.
@@ -212,7 +289,7 @@ pub enum Liveness {
 pub fn liveness(run: &str, role: &str) -> anyhow::Result<Liveness> {
     let wanted = format!("fam-hgnn/{run}/{role}");
     let mut state = Liveness::Absent;
-    Node::<Ipc>::list(iceoryx2::config::Config::global_config(), |node| {
+    Node::<Ipc>::list(&domain(run)?, |node| {
         match node {
             NodeState::Alive(view) => {
                 if view
@@ -246,7 +323,7 @@ pub fn liveness(run: &str, role: &str) -> anyhow::Result<Liveness> {
 pub fn run_nodes(run: &str) -> anyhow::Result<Vec<(String, Liveness)>> {
     let prefix = format!("fam-hgnn/{run}/");
     let mut found = Vec::new();
-    Node::<Ipc>::list(iceoryx2::config::Config::global_config(), |node| {
+    Node::<Ipc>::list(&domain(run)?, |node| {
         let (details, state) = match &node {
             NodeState::Alive(view) => (view.details().clone(), Liveness::Alive),
             NodeState::Dead(view) => (view.details().clone(), Liveness::Dead),
@@ -263,18 +340,14 @@ pub fn run_nodes(run: &str) -> anyhow::Result<Vec<(String, Liveness)>> {
     Ok(found)
 }
 
-/// Removes the stale resources of every dead node (of any run).
-pub fn cleanup_dead_nodes() -> anyhow::Result<usize> {
-    let mut removed = 0;
-    Node::<Ipc>::list(iceoryx2::config::Config::global_config(), |node| {
-        if let NodeState::Dead(view) = node {
-            if view.try_remove_stale_resources().is_ok() {
-                removed += 1;
-            }
-        }
-        CallbackProgression::Continue
-    })
-    .map_err(|e| anyhow::anyhow!("cannot list the iceoryx2 nodes: {e:?}"))
-    .context("cleanup")?;
-    Ok(removed)
+/// What a run left behind after its processes died: the stale resources of
+/// its dead nodes and, once none is alive, its domain. Returns the number
+/// of dead nodes cleaned.
+pub fn cleanup_run(run: &str) -> anyhow::Result<usize> {
+    let dead = run_nodes(run)?
+        .iter()
+        .filter(|(_, state)| *state == Liveness::Dead)
+        .count();
+    leave_domain(run).context("cleanup")?;
+    Ok(dead)
 }

@@ -134,6 +134,6 @@ pub fn measure(
         }
     }
     let _ = std::fs::remove_file(&config_path);
-    let _ = actor::transport::cleanup_dead_nodes();
+    let _ = actor::transport::cleanup_run(&run);
     result
 }

@@ -42,7 +42,7 @@ pub struct ShmSource {
     layout: Publisher<Ipc, u32, ()>,
     waitset: WaitSet<Ipc>,
     running: Running,
-    _node: Node<Ipc>,
+    _node: transport::RunNode,
 }
 
 /// Per environment, the episode in progress (its return and length so far).

@@ -179,7 +179,7 @@ pub fn run(run: &str, messages: usize, actors: usize, warmup: usize) -> anyhow::
         })
     })();
     let _ = std::fs::remove_dir_all(&scratch);
-    let _ = transport::cleanup_dead_nodes();
+    let _ = transport::cleanup_run(&run);
     result
 }
 
