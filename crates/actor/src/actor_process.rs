@@ -102,37 +102,7 @@ impl TransitionSink for ChunkSink<'_> {
             self.open[env] = Some(chunk);
         }
         let chunk = self.open[env].as_mut().expect("just loaned");
-        let mut f = 0;
-        if s.terminated {
-            f |= flags::TERMINATED;
-        }
-        if s.truncated {
-            f |= flags::TRUNCATED;
-        }
-        if s.collided_now {
-            f |= flags::COLLIDED_NOW;
-        }
-        if let Some((record, cause)) = s.episode {
-            if record.success {
-                f |= flags::SUCCESS;
-            }
-            match cause {
-                EndCause::Reached => f |= flags::REACHED,
-                EndCause::OutOfMap => f |= flags::OUT_OF_MAP,
-                EndCause::Timeout => {}
-            }
-        }
-        let t = Transition {
-            nodes: obs.nodes,
-            attention: obs.attention,
-            action: s.action,
-            log_prob: s.log_prob,
-            value: s.value,
-            reward: s.reward,
-            truncation_value: s.truncation_value,
-            n_obstacles: obs.n_obstacles as u32,
-            flags: f,
-        };
+        let t = transition_of(obs, s);
         let i = self.fill[env];
         // SAFETY: `i < CHUNK_CAPACITY` (a full chunk is sent below); writes one
         // whole transition into the loaned memory.
@@ -145,6 +115,61 @@ impl TransitionSink for ChunkSink<'_> {
         }
         Ok(())
     }
+}
+
+/// The transition of one step, as it goes over any transport.
+pub(crate) fn transition_of(obs: &GraphObservation, s: &StepRecord) -> Transition {
+    let mut f = 0;
+    if s.terminated {
+        f |= flags::TERMINATED;
+    }
+    if s.truncated {
+        f |= flags::TRUNCATED;
+    }
+    if s.collided_now {
+        f |= flags::COLLIDED_NOW;
+    }
+    if let Some((record, cause)) = s.episode {
+        if record.success {
+            f |= flags::SUCCESS;
+        }
+        match cause {
+            EndCause::Reached => f |= flags::REACHED,
+            EndCause::OutOfMap => f |= flags::OUT_OF_MAP,
+            EndCause::Timeout => {}
+        }
+    }
+    Transition {
+        nodes: obs.nodes,
+        attention: obs.attention,
+        action: s.action,
+        log_prob: s.log_prob,
+        value: s.value,
+        reward: s.reward,
+        truncation_value: s.truncation_value,
+        n_obstacles: obs.n_obstacles as u32,
+        flags: f,
+    }
+}
+
+/// The chunk header of each of `collector`'s environments for policy
+/// `version` (sequence, length and values are filled at each send).
+pub(crate) fn chunk_headers(
+    collector: &Collector,
+    actor_id: usize,
+    version: u64,
+    weights_wait_ns: u64,
+) -> Vec<ChunkHeader> {
+    (0..collector.len())
+        .map(|e| ChunkHeader {
+            layout_version: LAYOUT_VERSION,
+            actor_id: actor_id as u32,
+            env_id: collector.global_index(e) as u32,
+            policy_version: version as u32,
+            weights_wait_ns,
+            ..ChunkHeader::default()
+        })
+        .collect()
 }
 
 /// Runs actor `opts.actor_id` of run `opts.run` until the learner is gone
@@ -261,16 +286,7 @@ pub fn run_actor(config: &Config, opts: &ActorOptions) -> anyhow::Result<ActorEx
             open: (0..collector.len()).map(|_| None).collect(),
             fill: vec![0; collector.len()],
             seq: vec![0; collector.len()],
-            header: (0..collector.len())
-                .map(|e| ChunkHeader {
-                    layout_version: LAYOUT_VERSION,
-                    actor_id: opts.actor_id as u32,
-                    env_id: collector.global_index(e) as u32,
-                    policy_version: version as u32,
-                    weights_wait_ns,
-                    ..ChunkHeader::default()
-                })
-                .collect(),
+            header: chunk_headers(&collector, opts.actor_id, version, weights_wait_ns),
             steps_left: config.ppo.n_steps,
         };
         for _ in 0..config.ppo.n_steps {

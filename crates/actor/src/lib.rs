@@ -21,6 +21,8 @@ pub mod log;
 pub mod network_policy;
 pub mod observation;
 pub mod policy;
+#[cfg(feature = "zenoh")]
+pub mod remote;
 pub mod render;
 pub mod seed;
 pub mod transport;

@@ -93,6 +93,18 @@ enum Command {
         #[arg(long, hide = true)]
         layout_version: Option<u32>,
     },
+    /// Runs one actor on this host for a learner on another (over Zenoh;
+    /// needs a build with `--features zenoh`): the learner hands it a slot,
+    /// the run id and the run's config.
+    Connect {
+        /// The learner's `--listen` endpoint, `tcp/ADDRESS:PORT`.
+        #[arg(long)]
+        connect: String,
+        /// Seconds to keep trying to join, and to wait for a learner gone
+        /// silent (its link may come back), before giving up.
+        #[arg(long, default_value_t = 60.0)]
+        learner_timeout: f64,
+    },
     /// Removes what the dead processes of a run left in shared memory.
     Cleanup {
         /// The run id (launch.sh prints it).
@@ -214,6 +226,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let r = actor::actor_process::run_actor(&config, &opts);
             actor::actor_process::in_actor(r, &opts)?;
         }
+        Command::Connect {
+            connect,
+            learner_timeout,
+        } => connect_remote(connect, learner_timeout)?,
         Command::Cleanup { run } => {
             actor::actor_process::check_run_id(&run)?;
             let removed = actor::transport::cleanup_run(&run)?;
@@ -291,4 +307,21 @@ fn print_table(policy: &str, rows: &[EvalRow]) {
             r.mean_return
         );
     }
+}
+
+#[cfg(feature = "zenoh")]
+fn connect_remote(connect: String, learner_timeout: f64) -> anyhow::Result<()> {
+    let opts = actor::remote::RemoteOptions {
+        connect,
+        learner_timeout: std::time::Duration::from_secs_f64(learner_timeout.max(0.0)),
+    };
+    actor::remote::run_remote_actor(&opts).with_context(|| format!("remote actor via {}", opts.connect))?;
+    Ok(())
+}
+
+#[cfg(not(feature = "zenoh"))]
+fn connect_remote(_connect: String, _learner_timeout: f64) -> anyhow::Result<()> {
+    bail!(
+        "this actor is built without Zenoh: build it with `cargo build --release -p actor --features zenoh`"
+    )
 }

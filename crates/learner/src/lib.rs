@@ -13,6 +13,7 @@ pub mod bench;
 pub mod bench_report;
 pub mod collect_bench;
 pub mod gae;
+pub mod gather;
 pub mod loss;
 pub mod metrics;
 pub mod plot;
@@ -23,3 +24,5 @@ pub mod shm_source;
 pub mod source;
 pub mod train;
 pub mod transport_bench;
+#[cfg(feature = "zenoh")]
+pub mod zenoh_source;

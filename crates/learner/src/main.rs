@@ -61,6 +61,18 @@ enum Command {
         /// environments are left out of the iteration.
         #[arg(long, default_value_t = 5.0)]
         absent_after: f64,
+        /// With `--transport shm`: also take actors on other hosts, which
+        /// connect to this Zenoh endpoint (`tcp/ADDRESS:PORT`; needs a build
+        /// with `--features zenoh`). `--actors` may then be 0.
+        #[arg(long)]
+        listen: Option<String>,
+        /// With `--listen`: remote actor slots (ids after the local actors').
+        #[arg(long, default_value_t = 1)]
+        remote_actors: usize,
+        /// With `--listen`: seconds to wait for the remote actors to join
+        /// before the first iteration.
+        #[arg(long, default_value_t = 30.0)]
+        join_wait: f64,
     },
     /// Draws return and success rate against transitions (mean and spread over runs).
     Plot {
@@ -198,6 +210,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             run_id,
             actors,
             absent_after,
+            listen,
+            remote_actors,
+            join_wait,
         } => {
             let (config, run_dir) = match (config, run_dir, resume) {
                 (_, None, true) => anyhow::bail!("--resume needs the --run-dir of the run to continue"),
@@ -221,7 +236,26 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 progress: !no_progress,
             };
             match transport {
+                Transport::Local if listen.is_some() => {
+                    anyhow::bail!("--listen takes remote actors beside local ones: it needs --transport shm")
+                }
                 Transport::Local => train(&config, &mut LocalSource::new(&config)?, &opts),
+                Transport::Shm if listen.is_some() => {
+                    let run_id = run_id.context("--transport shm needs --run-id")?;
+                    let absent = std::time::Duration::from_secs_f64(absent_after.max(0.0));
+                    let join_wait = std::time::Duration::from_secs_f64(join_wait.max(0.0));
+                    let listen = listen.expect("matched");
+                    remote_train(
+                        &config,
+                        &opts,
+                        &run_id,
+                        actors,
+                        remote_actors,
+                        &listen,
+                        absent,
+                        join_wait,
+                    )
+                }
                 Transport::Shm => {
                     let run_id = run_id.context("--transport shm needs --run-id")?;
                     let absent = std::time::Duration::from_secs_f64(absent_after.max(0.0));
@@ -353,4 +387,42 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// Trains with local and remote actors.
+#[cfg(feature = "zenoh")]
+#[allow(clippy::too_many_arguments)]
+fn remote_train(
+    config: &Config,
+    opts: &RunOptions,
+    run_id: &str,
+    local: usize,
+    remote: usize,
+    listen: &str,
+    absent: std::time::Duration,
+    join_wait: std::time::Duration,
+) -> anyhow::Result<()> {
+    actor::actor_process::check_run_id(run_id)?;
+    let mut source =
+        learner::zenoh_source::ZenohSource::new(config, run_id, local, remote, listen, absent, join_wait)?;
+    actor::say!("learner: run id {run_id}, {local} local and {remote} remote actor processes");
+    train(config, &mut source, opts)
+}
+
+#[cfg(not(feature = "zenoh"))]
+#[allow(clippy::too_many_arguments)]
+fn remote_train(
+    _config: &Config,
+    _opts: &RunOptions,
+    _run_id: &str,
+    _local: usize,
+    _remote: usize,
+    _listen: &str,
+    _absent: std::time::Duration,
+    _join_wait: std::time::Duration,
+) -> anyhow::Result<()> {
+    anyhow::bail!(
+        "--listen needs a learner built with Zenoh: `cargo build --release -p learner -p actor --features zenoh` \
+         (scripts/launch.sh --listen does it)"
+    )
 }

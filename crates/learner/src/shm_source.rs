@@ -9,11 +9,10 @@
 
 use std::time::{Duration, Instant};
 
-use actor::collector::{env_share, EpisodeRecord};
+use actor::collector::env_share;
 use actor::config::Config;
 use actor::transport::{self, Ipc, Liveness, Sizing, WAIT_SLICE};
-use anyhow::bail;
-use hdrhistogram::Histogram;
+use anyhow::{bail, Context};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -21,11 +20,11 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use model::ActorCritic;
-use serde::{Deserialize, Serialize};
-use shm_types::{flags, TrajectoryChunk, WeightsMessage, CHUNK_CAPACITY, LAYOUT_VERSION, MAX_PARAMS};
+use shm_types::{TrajectoryChunk, WeightsMessage, LAYOUT_VERSION, MAX_PARAMS};
 
+use crate::gather::{EpisodeTracker, Gather, Presence, Verdict};
 use crate::rollout::RolloutBuffer;
-use crate::source::{Collected, TransitionSource, TransportStats};
+use crate::source::{Collected, TransitionSource};
 
 /// The learner's ports of a run.
 pub struct ShmSource {
@@ -41,15 +40,8 @@ pub struct ShmSource {
     chunk_ready: Listener<Ipc>,
     layout: Publisher<Ipc, u32, ()>,
     waitset: WaitSet<Ipc>,
-    running: Running,
+    episodes: EpisodeTracker,
     _node: transport::RunNode,
-}
-
-/// Per environment, the episode in progress (its return and length so far).
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-struct Running {
-    returns: Vec<f32>,
-    lengths: Vec<u32>,
 }
 
 fn debug(e: impl std::fmt::Debug) -> anyhow::Error {
@@ -102,15 +94,12 @@ impl ShmSource {
             chunk_ready,
             layout,
             waitset,
-            running: Running {
-                returns: vec![0.0; n_envs],
-                lengths: vec![0; n_envs],
-            },
+            episodes: EpisodeTracker::new(n_envs),
             _node: node,
         })
     }
 
-    fn publish(&self, policy: &ActorCritic, version: u64) -> anyhow::Result<()> {
+    pub(crate) fn publish(&self, policy: &ActorCritic, version: u64) -> anyhow::Result<()> {
         self.send_weights(version, policy.params.layout_hash(), &policy.params.to_flat()?)
     }
 
@@ -141,6 +130,78 @@ impl ShmSource {
     }
 }
 
+impl ShmSource {
+    /// Moves every chunk that has arrived into `gather`.
+    pub(crate) fn drain(&self, gather: &mut Gather, buffer: &mut RolloutBuffer) -> anyhow::Result<()> {
+        while let Some(sample) = self.chunks.receive().map_err(debug)? {
+            gather.accept(sample.payload(), buffer)?;
+        }
+        Ok(())
+    }
+
+    /// Waits at most `timeout` for a chunk's wake-up call, then drains.
+    #[cfg_attr(not(feature = "zenoh"), allow(dead_code))]
+    /// Returns `false` on a termination request (SIGTERM, Ctrl-C).
+    pub(crate) fn receive(
+        &self,
+        timeout: Duration,
+        gather: &mut Gather,
+        buffer: &mut RolloutBuffer,
+    ) -> anyhow::Result<bool> {
+        self.chunk_ready.timed_wait(|_| {}, timeout).map_err(debug)?;
+        self.drain(gather, buffer)?;
+        Ok(self._node.wait(Duration::ZERO).is_ok())
+    }
+
+    /// Looks at the actors of `presence` (ids `0..presence.len()`, of
+    /// `n_actors` in the run) whose environments are still awaited: hands the
+    /// history (layout, current weights) to ports that connected since the
+    /// last look, and gives up the environments of an actor absent for
+    /// longer than `absent_after`.
+    pub(crate) fn check_actors(
+        &self,
+        gather: &mut Gather,
+        presence: &mut [Presence],
+        n_actors: usize,
+        version: u64,
+    ) -> anyhow::Result<()> {
+        self.weights.update_connections().map_err(debug)?;
+        self.layout.update_connections().map_err(debug)?;
+        for (k, seen) in presence.iter_mut().enumerate() {
+            let share = env_share(self.n_envs, n_actors, k);
+            if !gather.awaits(share.clone()) {
+                continue;
+            }
+            let state = transport::liveness(&self.run, &format!("actor-{k}"))?;
+            match seen.observe(state == Liveness::Alive, self.absent_after) {
+                Verdict::Alive | Verdict::Back | Verdict::Waiting => {}
+                // Gone earlier in this collection: already given up.
+                Verdict::StillGone => gather.give_up(share),
+                Verdict::Lost => actor::say!(
+                    "learner: actor {k} of run {} is {} (last seen {} ms ago); waiting up to {:?} for it",
+                    self.run,
+                    if state == Liveness::Dead {
+                        "dead, its resources cleaned"
+                    } else {
+                        "absent"
+                    },
+                    seen.absent_ms(),
+                    self.absent_after
+                ),
+                Verdict::Gone => {
+                    actor::say!(
+                        "learner: actor {k} of run {} is gone; iteration {} goes on without environments {share:?}",
+                        self.run,
+                        version + 1
+                    );
+                    gather.give_up(share);
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 impl TransitionSource for ShmSource {
     fn collect(
         &mut self,
@@ -155,146 +216,28 @@ impl TransitionSource for ShmSource {
         );
         self.publish(policy, version)?;
         let publish_s = start.elapsed().as_secs_f64();
-        let mut latency = Histogram::<u64>::new(3).expect("3 significant digits are valid");
-        let mut actor_wait_ns: Vec<Option<u64>> = vec![None; self.sizing.actors];
-        let chunks_per_env = self.n_steps.div_ceil(CHUNK_CAPACITY);
-        let mut received = vec![vec![false; chunks_per_env]; self.n_envs];
-        let mut done_envs = vec![false; self.n_envs];
-        let mut missing = vec![false; self.n_envs];
-        let mut stale = 0usize;
-        // When each actor was last seen alive (or the collection started),
-        // and whether its absence has been reported.
-        let mut last_alive = vec![Instant::now(); self.sizing.actors];
-        let mut reported = vec![false; self.sizing.actors];
+        let mut gather = Gather::new(version, buffer, self.sizing.actors);
+        // Each actor counts as seen when the collection starts.
+        let mut presence = vec![Presence::now(); self.sizing.actors];
         let guard = self
             .waitset
             .attach_notification(&self.chunk_ready)
             .map_err(debug)?;
         let mut last_check = Instant::now();
-        while (0..self.n_envs).any(|e| !done_envs[e] && !missing[e]) {
+        while !gather.complete() {
             if !transport::wait_slice(&self.waitset, &guard, &self.chunk_ready)? {
                 bail!("interrupted while waiting for the actors");
             }
-            while let Some(sample) = self.chunks.receive().map_err(debug)? {
-                let chunk = sample.payload();
-                let h = chunk.header;
-                if h.layout_version != LAYOUT_VERSION {
-                    bail!(
-                        "a chunk of payload layout v{} reached a learner of layout v{LAYOUT_VERSION}",
-                        h.layout_version
-                    );
-                }
-                let (env, seq) = (h.env_id as usize, h.seq as usize);
-                if h.policy_version as u64 != version || env >= self.n_envs || seq >= chunks_per_env {
-                    stale += 1;
-                    continue;
-                }
-                let _ = latency.record(shm_types::monotonic_ns().saturating_sub(h.sent_at_ns) / 1000);
-                if let Some(wait) = actor_wait_ns.get_mut(h.actor_id as usize) {
-                    wait.get_or_insert(h.weights_wait_ns);
-                }
-                for (j, t) in chunk.valid().iter().enumerate() {
-                    let step = seq * CHUNK_CAPACITY + j;
-                    if step < self.n_steps {
-                        buffer.record_transition(buffer.index(env, step), t)?;
-                    }
-                }
-                received[env][seq] = true;
-                if seq + 1 == chunks_per_env {
-                    buffer.next_values[env] = h.next_value;
-                }
-                done_envs[env] = received[env].iter().all(|&r| r);
-            }
+            self.drain(&mut gather, buffer)?;
             if last_check.elapsed() >= WAIT_SLICE {
                 last_check = Instant::now();
-                // Hands the history (layout, current weights) to actors that
-                // connected since the last look.
-                self.weights.update_connections().map_err(debug)?;
-                self.layout.update_connections().map_err(debug)?;
-                for (k, seen) in last_alive.iter_mut().enumerate() {
-                    let share = env_share(self.n_envs, self.sizing.actors, k);
-                    if share.clone().all(|e| done_envs[e] || missing[e]) {
-                        continue;
-                    }
-                    let state = transport::liveness(&self.run, &format!("actor-{k}"))?;
-                    if state == Liveness::Alive {
-                        *seen = Instant::now();
-                        reported[k] = false;
-                        continue;
-                    }
-                    if !reported[k] {
-                        reported[k] = true;
-                        actor::say!(
-                            "learner: actor {k} of run {} is {} (last seen {} ms ago); waiting up to {:?} for it",
-                            self.run,
-                            if state == Liveness::Dead { "dead, its resources cleaned" } else { "absent" },
-                            seen.elapsed().as_millis(),
-                            self.absent_after
-                        );
-                    }
-                    if seen.elapsed() > self.absent_after {
-                        actor::say!(
-                            "learner: actor {k} of run {} is gone; iteration {} goes on without environments {share:?}",
-                            self.run,
-                            version + 1
-                        );
-                        for e in share {
-                            missing[e] |= !done_envs[e];
-                        }
-                    }
-                }
+                self.check_actors(&mut gather, &mut presence, self.sizing.actors, version)?;
             }
         }
         drop(guard);
-        for (active, missing) in buffer.active.iter_mut().zip(&missing) {
-            *active = !missing;
-        }
-        anyhow::ensure!(
-            buffer.active.iter().any(|&a| a),
-            "every actor of run {} is gone",
-            self.run
-        );
-
-        // Episodes, in (step, environment) order as the in-process source reports them.
-        let mut episodes = Vec::new();
-        for t in 0..self.n_steps {
-            for e in (0..self.n_envs).filter(|&e| buffer.active[e]) {
-                let i = buffer.index(e, t);
-                self.running.returns[e] += buffer.rewards[i];
-                self.running.lengths[e] += 1;
-                if buffer.dones[i] {
-                    episodes.push(EpisodeRecord {
-                        episode_return: self.running.returns[e],
-                        success: buffer.flags[i] & flags::SUCCESS != 0,
-                        length: self.running.lengths[e],
-                    });
-                    self.running.returns[e] = 0.0;
-                    self.running.lengths[e] = 0;
-                }
-            }
-        }
-        for e in (0..self.n_envs).filter(|&e| !buffer.active[e]) {
-            // The replacement actor starts its environments afresh.
-            self.running.returns[e] = 0.0;
-            self.running.lengths[e] = 0;
-        }
-        let waits: Vec<f64> = actor_wait_ns
-            .iter()
-            .flatten()
-            .map(|&ns| ns as f64 * 1e-9)
-            .collect();
-        Ok(Collected {
-            episodes,
-            seconds: start.elapsed().as_secs_f64(),
-            stale_dropped: stale,
-            missing_envs: (0..self.n_envs).filter(|&e| missing[e]).collect(),
-            transport: Some(TransportStats {
-                publish_s,
-                actor_wait_s: waits.iter().sum::<f64>() / waits.len().max(1) as f64,
-                chunk_p50_us: latency.value_at_quantile(0.5) as f64,
-                chunk_p99_us: latency.value_at_quantile(0.99) as f64,
-            }),
-        })
+        gather
+            .finish(buffer, &mut self.episodes, publish_s)
+            .with_context(|| format!("run {}", self.run))
     }
 
     fn finish(&mut self) -> anyhow::Result<()> {
@@ -318,16 +261,13 @@ impl TransitionSource for ShmSource {
     }
 
     fn save_state(&self) -> anyhow::Result<Vec<u8>> {
-        Ok(postcard::to_stdvec(&self.running)?)
+        Ok(postcard::to_stdvec(&self.episodes)?)
     }
 
     fn restore_state(&mut self, _state: &[u8]) -> anyhow::Result<()> {
         // Actor processes start their environments afresh on a relaunch, so
         // the episodes in progress start afresh too.
-        self.running = Running {
-            returns: vec![0.0; self.n_envs],
-            lengths: vec![0; self.n_envs],
-        };
+        self.episodes = EpisodeTracker::new(self.n_envs);
         Ok(())
     }
 }

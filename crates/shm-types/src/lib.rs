@@ -177,6 +177,151 @@ impl TrajectoryChunk {
     }
 }
 
+/// Why bytes from a wire are not a payload of this build.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum PayloadError {
+    /// Its layout version is not [`LAYOUT_VERSION`].
+    Layout {
+        /// The version the bytes carry.
+        found: u32,
+    },
+    /// Its length does not match the count of valid entries it declares.
+    Length {
+        /// Bytes received.
+        found: usize,
+        /// Bytes the declared count needs.
+        expected: usize,
+    },
+}
+
+impl std::fmt::Display for PayloadError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Layout { found } => write!(
+                f,
+                "payload layout v{found} reached a process of layout v{LAYOUT_VERSION}: rebuild both from the same sources"
+            ),
+            Self::Length { found, expected } => {
+                write!(f, "payload of {found} bytes where its header declares {expected}")
+            }
+        }
+    }
+}
+
+impl std::error::Error for PayloadError {}
+
+/// The first `len` bytes of `value`.
+///
+/// # Safety
+/// `T` is one of this crate's payloads: `repr(C)`, without padding (the
+/// size asserts below) and made of `f32`, `u32` and `u64` only, so each of
+/// its bytes is initialised; `len <= size_of::<T>()`.
+unsafe fn prefix_bytes<T>(value: &T, len: usize) -> &[u8] {
+    debug_assert!(len <= std::mem::size_of::<T>());
+    std::slice::from_raw_parts((value as *const T).cast::<u8>(), len)
+}
+
+/// A zeroed `T` with `bytes` copied over its start, once `check` accepts
+/// the zeroed-then-filled header.
+///
+/// # Safety
+/// As [`prefix_bytes`]; in addition every bit pattern is a valid `T`.
+unsafe fn from_prefix<T>(
+    bytes: &[u8],
+    header_len: usize,
+    expected: impl Fn(&T) -> usize,
+) -> Result<Box<T>, PayloadError> {
+    if bytes.len() < header_len || bytes.len() > std::mem::size_of::<T>() {
+        return Err(PayloadError::Length {
+            found: bytes.len(),
+            expected: header_len.max(bytes.len().min(std::mem::size_of::<T>())),
+        });
+    }
+    let layout = u32::from_ne_bytes(bytes[..4].try_into().expect("4 bytes"));
+    if layout != LAYOUT_VERSION {
+        return Err(PayloadError::Layout { found: layout });
+    }
+    let mut boxed = Box::<T>::new_zeroed();
+    std::ptr::copy_nonoverlapping(bytes.as_ptr(), boxed.as_mut_ptr().cast::<u8>(), header_len);
+    let value = boxed.assume_init();
+    let want = expected(&value);
+    if bytes.len() != want {
+        return Err(PayloadError::Length {
+            found: bytes.len(),
+            expected: want,
+        });
+    }
+    let ptr = Box::into_raw(value);
+    std::ptr::copy_nonoverlapping(bytes.as_ptr(), ptr.cast::<u8>(), bytes.len());
+    Ok(Box::from_raw(ptr))
+}
+
+impl TrajectoryChunk {
+    /// Bytes of the header and the valid transitions: the chunk as it
+    /// travels over a network (its prefix of the shared-memory layout).
+    pub fn as_bytes(&self) -> &[u8] {
+        let len = self.header.len.min(CHUNK_CAPACITY as u32) as usize;
+        // SAFETY: a payload of this crate; the prefix ends within the struct.
+        unsafe { prefix_bytes(self, CHUNK_HEADER_BYTES + len * std::mem::size_of::<Transition>()) }
+    }
+
+    /// The chunk whose bytes [`TrajectoryChunk::as_bytes`] gave, after
+    /// checking the layout version and that the length matches the header.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Box<Self>, PayloadError> {
+        // SAFETY: a payload of this crate, valid for any bits.
+        unsafe {
+            from_prefix::<Self>(bytes, CHUNK_HEADER_BYTES, |c| {
+                CHUNK_HEADER_BYTES
+                    + (c.header.len as usize).min(CHUNK_CAPACITY + 1) * std::mem::size_of::<Transition>()
+            })
+        }
+    }
+}
+
+impl WeightsMessage {
+    /// Bytes of the header and the valid parameters (see
+    /// [`TrajectoryChunk::as_bytes`]).
+    pub fn as_bytes(&self) -> &[u8] {
+        let len = (self.len as usize).min(MAX_PARAMS);
+        // SAFETY: a payload of this crate; the prefix ends within the struct.
+        unsafe { prefix_bytes(self, WEIGHTS_HEADER_BYTES + 4 * len) }
+    }
+
+    /// The message whose bytes [`WeightsMessage::as_bytes`] gave, checked as
+    /// [`TrajectoryChunk::from_bytes`] checks a chunk.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Box<Self>, PayloadError> {
+        // SAFETY: a payload of this crate, valid for any bits.
+        unsafe {
+            from_prefix::<Self>(bytes, WEIGHTS_HEADER_BYTES, |w| {
+                WEIGHTS_HEADER_BYTES + 4 * (w.len as usize).min(MAX_PARAMS + 1)
+            })
+        }
+    }
+
+    /// A message of `params` at `version`, on the heap (it is 256 KiB).
+    pub fn boxed(version: u64, param_layout_hash: u64, params: &[f32]) -> Box<Self> {
+        assert!(
+            params.len() <= MAX_PARAMS,
+            "{} parameters exceed {MAX_PARAMS}",
+            params.len()
+        );
+        // SAFETY: every bit pattern is a valid message.
+        let mut w = unsafe { Box::<Self>::new_zeroed().assume_init() };
+        w.layout_version = LAYOUT_VERSION;
+        w.len = params.len() as u32;
+        w.version = version;
+        w.param_layout_hash = param_layout_hash;
+        w.params[..params.len()].copy_from_slice(params);
+        w.sent_at_ns = monotonic_ns();
+        w
+    }
+}
+
+/// Bytes before a chunk's first transition.
+const CHUNK_HEADER_BYTES: usize = std::mem::offset_of!(TrajectoryChunk, transitions);
+/// Bytes before a weights message's first parameter.
+const WEIGHTS_HEADER_BYTES: usize = std::mem::offset_of!(WeightsMessage, params);
+
 impl Transition {
     /// A transition with every field zero.
     pub const ZERO: Transition = Transition {
@@ -219,6 +364,12 @@ const _: () = {
     assert!(MAX_NODES == 18);
     assert!(size_of::<WeightsMessage>() == 32 + 4 * MAX_PARAMS);
     assert!(align_of::<WeightsMessage>() == 8);
+    // The byte views start with the layout version.
+    assert!(core::mem::offset_of!(TrajectoryChunk, header) == 0);
+    assert!(core::mem::offset_of!(ChunkHeader, layout_version) == 0);
+    assert!(core::mem::offset_of!(WeightsMessage, layout_version) == 0);
+    assert!(CHUNK_HEADER_BYTES == 48);
+    assert!(WEIGHTS_HEADER_BYTES == 32);
 };
 
 #[cfg(test)]
@@ -253,6 +404,64 @@ mod tests {
         assert_eq!(chunk.valid().len(), 3);
         chunk.header.len = u32::MAX;
         assert_eq!(chunk.valid().len(), CHUNK_CAPACITY);
+    }
+
+    #[test]
+    fn a_chunk_survives_its_byte_view_and_a_bad_one_is_refused() {
+        let mut chunk: Box<TrajectoryChunk> = Box::new(TrajectoryChunk {
+            header: ChunkHeader {
+                layout_version: LAYOUT_VERSION,
+                actor_id: 3,
+                env_id: 5,
+                len: 2,
+                next_value: 1.5,
+                ..ChunkHeader::default()
+            },
+            transitions: [Transition::ZERO; CHUNK_CAPACITY],
+        });
+        chunk.transitions[1].reward = 7.0;
+        chunk.transitions[2].reward = 9.0; // past len: not sent
+        let bytes = chunk.as_bytes();
+        assert_eq!(bytes.len(), 48 + 2 * 1760);
+        let back = TrajectoryChunk::from_bytes(bytes).unwrap();
+        assert_eq!(back.header.actor_id, 3);
+        assert_eq!(back.header.next_value, 1.5);
+        assert_eq!(back.transitions[1].reward, 7.0);
+        assert_eq!(back.transitions[2].reward, 0.0);
+
+        let short = &bytes[..bytes.len() - 4];
+        assert_eq!(
+            TrajectoryChunk::from_bytes(short).unwrap_err(),
+            PayloadError::Length {
+                found: bytes.len() - 4,
+                expected: bytes.len()
+            }
+        );
+        let mut other = bytes.to_vec();
+        other[..4].copy_from_slice(&(LAYOUT_VERSION + 1).to_ne_bytes());
+        assert_eq!(
+            TrajectoryChunk::from_bytes(&other).unwrap_err(),
+            PayloadError::Layout {
+                found: LAYOUT_VERSION + 1
+            }
+        );
+        assert!(TrajectoryChunk::from_bytes(&bytes[..10]).is_err());
+    }
+
+    #[test]
+    fn weights_survive_their_byte_view() {
+        let w = WeightsMessage::boxed(4, 0xabc, &[1.0, -2.0, 3.5]);
+        let bytes = w.as_bytes();
+        assert_eq!(bytes.len(), 32 + 12);
+        let back = WeightsMessage::from_bytes(bytes).unwrap();
+        assert_eq!((back.version, back.param_layout_hash), (4, 0xabc));
+        assert_eq!(back.valid(), &[1.0, -2.0, 3.5]);
+        let mut lying = bytes.to_vec();
+        lying[4..8].copy_from_slice(&4u32.to_ne_bytes());
+        assert!(matches!(
+            WeightsMessage::from_bytes(&lying),
+            Err(PayloadError::Length { expected: 48, .. })
+        ));
     }
 
     #[test]

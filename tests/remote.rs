@@ -1,0 +1,278 @@
+//! A learner with one local (iceoryx2) and one remote (Zenoh) actor, the
+//! remote one in its own network namespace joined by a veth pair, for
+//! `configs/smoke.toml` (run for 400 iterations): the link is cut mid-run
+//! and restored. Needs root
+//! and iproute2; skipped with a message where a namespace cannot be made.
+//! Built only with `--features zenoh` (the README's test command has it).
+
+use std::io::Write;
+use std::net::{Ipv4Addr, TcpListener};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use e2e::{assert_run_gone, bin_dir, column, command, root, run_id, temp_dir, wait_for, wait_until};
+
+/// A network namespace and the veth pair that joins it to this one; both
+/// removed on drop.
+struct Netns {
+    name: String,
+    host_if: String,
+    host_ip: Ipv4Addr,
+}
+
+fn ip(args: &[&str]) -> Result<(), String> {
+    let out = Command::new("ip")
+        .args(args)
+        .output()
+        .map_err(|e| format!("ip: {e}"))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "ip {}: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&out.stderr).trim()
+        ))
+    }
+}
+
+impl Netns {
+    fn create() -> Result<Self, String> {
+        let pid = std::process::id();
+        let subnet = 10 + pid % 240;
+        let ns = Netns {
+            name: format!("fam-e2e-{pid}"),
+            host_if: format!("fh{pid}"),
+            host_ip: Ipv4Addr::new(10, 213, subnet as u8, 1),
+        };
+        let peer_if = format!("fn{pid}");
+        let peer_ip = format!("10.213.{subnet}.2/24");
+        let host_cidr = format!("{}/24", ns.host_ip);
+        ip(&["netns", "add", &ns.name])?;
+        // From here on, drop removes whatever was made.
+        ip(&[
+            "link",
+            "add",
+            &ns.host_if,
+            "type",
+            "veth",
+            "peer",
+            "name",
+            &peer_if,
+        ])?;
+        ip(&["link", "set", &peer_if, "netns", &ns.name])?;
+        ip(&["addr", "add", &host_cidr, "dev", &ns.host_if])?;
+        ip(&["link", "set", &ns.host_if, "up"])?;
+        ip(&[
+            "netns", "exec", &ns.name, "ip", "addr", "add", &peer_ip, "dev", &peer_if,
+        ])?;
+        ip(&["netns", "exec", &ns.name, "ip", "link", "set", &peer_if, "up"])?;
+        ip(&["netns", "exec", &ns.name, "ip", "link", "set", "lo", "up"])?;
+        Ok(ns)
+    }
+
+    fn set_link(&self, up: bool) {
+        ip(&["link", "set", &self.host_if, if up { "up" } else { "down" }]).unwrap();
+    }
+}
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        let _ = ip(&["link", "del", &self.host_if]);
+        let _ = ip(&["netns", "del", &self.name]);
+    }
+}
+
+/// A child process killed if the test fails before it exits.
+struct Reaped(std::process::Child);
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        if self.0.try_wait().ok().flatten().is_none() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+/// Removes what a failed test's killed processes left of the run in shared
+/// memory (dropped after the processes, which are declared later).
+struct CleanupOnDrop(String);
+
+impl Drop for CleanupOnDrop {
+    fn drop(&mut self) {
+        let _ = command("actor").args(["cleanup", "--run", &self.0]).output();
+    }
+}
+
+fn log_has(path: &Path, needle: &str) -> bool {
+    std::fs::read_to_string(path).is_ok_and(|t| t.contains(needle))
+}
+
+fn rows(run_dir: &Path) -> usize {
+    std::fs::read_to_string(run_dir.join("metrics.csv")).map_or(0, |t| t.lines().count().saturating_sub(1))
+}
+
+#[test]
+fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
+    let ns = match Netns::create() {
+        Ok(ns) => ns,
+        Err(e) => {
+            let _ = writeln!(
+                std::io::stderr(),
+                "SKIPPED a_remote_actor_behind_a_cut_link_drops_out_and_rejoins: cannot make a network namespace \
+                 (needs root and iproute2): {e}"
+            );
+            return;
+        }
+    };
+    let dir = temp_dir("remote");
+    let run = run_id("remote");
+    let _cleanup = CleanupOnDrop(run.clone());
+    let run_dir = dir.join("run");
+    let port = TcpListener::bind((ns.host_ip, 0))
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let endpoint = format!("tcp/{}:{port}", ns.host_ip);
+    // configs/smoke.toml, run longer so that the cut and the return both
+    // fall well within the run.
+    let smoke = std::fs::read_to_string(root().join("configs/smoke.toml")).unwrap();
+    let longer = smoke.replacen("iterations = 200", "iterations = 400", 1);
+    assert_ne!(
+        smoke, longer,
+        "configs/smoke.toml no longer says `iterations = 200`"
+    );
+    let config = dir.join("smoke-longer.toml");
+    std::fs::write(&config, longer).unwrap();
+    let learner_log = dir.join("learner.log");
+
+    let mut learner = Reaped(
+        command("learner")
+            .args(["train", "--config"])
+            .arg(&config)
+            .arg("--run-dir")
+            .arg(&run_dir)
+            .args([
+                "--no-progress",
+                "--transport",
+                "shm",
+                "--run-id",
+                &run,
+                "--actors",
+                "1",
+            ])
+            .args([
+                "--listen",
+                &endpoint,
+                "--remote-actors",
+                "1",
+                "--absent-after",
+                "1",
+            ])
+            .stdout(std::fs::File::create(&learner_log).unwrap())
+            .stderr(std::fs::File::create(dir.join("learner.err")).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    let mut local = Reaped(
+        command("actor")
+            .arg("--config")
+            .arg(&config)
+            .args(["run", "--run", &run, "--actor-id", "0", "--actors", "2"])
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(dir.join("local.err")).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    let remote_log = dir.join("remote.err");
+    let mut remote = Reaped(
+        Command::new("ip")
+            .args(["netns", "exec", &ns.name])
+            .arg(bin_dir().join("actor"))
+            .args(["connect", "--connect", &endpoint])
+            .stdout(std::fs::File::create(dir.join("remote.out")).unwrap())
+            .stderr(std::fs::File::create(&remote_log).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    let err = dir.join("learner.err");
+
+    wait_until(Duration::from_secs(60), "the remote actor to join", || {
+        log_has(&err, "1 of 1 remote actors joined")
+    });
+    wait_until(
+        Duration::from_secs(60),
+        "three iterations with both actors",
+        || rows(&run_dir) >= 3,
+    );
+    let full = column(&run_dir, "transitions")[0];
+    assert_eq!(
+        full, 4096.0,
+        "an iteration with both actors has every environment"
+    );
+
+    // Cut the link: the learner notices within a few seconds and goes on.
+    let cut = Instant::now();
+    ns.set_link(false);
+    wait_until(Duration::from_secs(10), "the learner to notice the cut", || {
+        log_has(
+            &err,
+            &format!("remote actor 1 of run {run} lost its liveliness token"),
+        )
+    });
+    let noticed = cut.elapsed();
+    assert!(
+        noticed < Duration::from_secs(6),
+        "the cut was noticed after {noticed:?}"
+    );
+    let at_cut = rows(&run_dir);
+    wait_until(
+        Duration::from_secs(30),
+        "iterations without the remote actor",
+        || rows(&run_dir) >= at_cut + 3,
+    );
+    assert!(log_has(&err, "go on without environments 4..8"));
+
+    // Restore it: the same actor process rejoins without a restart.
+    ns.set_link(true);
+    wait_until(Duration::from_secs(30), "the remote actor to come back", || {
+        log_has(&err, &format!("remote actor 1 of run {run} is back\n"))
+    });
+    let at_back = rows(&run_dir);
+    wait_until(Duration::from_secs(60), "iterations after the return", || {
+        rows(&run_dir) >= at_back + 3
+    });
+    let transitions = column(&run_dir, "transitions");
+    let per_iteration: Vec<f64> = transitions.windows(2).map(|w| w[1] - w[0]).collect();
+    assert!(
+        per_iteration.contains(&2048.0),
+        "some iteration ran with the local actor's environments alone"
+    );
+    assert_eq!(
+        per_iteration.last().copied(),
+        Some(4096.0),
+        "the remote actor's environments are back in the last iteration: {per_iteration:?}"
+    );
+
+    let status = wait_for(&mut learner.0, Duration::from_secs(300), "the learner");
+    assert!(
+        status.success(),
+        "learner: {status}\n{}",
+        std::fs::read_to_string(&err).unwrap_or_default()
+    );
+    assert_eq!(rows(&run_dir), 400, "the run completes");
+    assert!(wait_for(&mut local.0, Duration::from_secs(20), "the local actor").success());
+    let remote_status = wait_for(&mut remote.0, Duration::from_secs(20), "the remote actor");
+    assert!(
+        remote_status.success(),
+        "remote actor: {remote_status}\n{}",
+        std::fs::read_to_string(&remote_log).unwrap_or_default()
+    );
+    assert!(log_has(&remote_log, "the learner finished the run"));
+    assert_run_gone(&run);
+    drop(ns);
+    let _ = std::fs::remove_dir_all(&dir);
+}
