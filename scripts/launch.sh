@@ -4,13 +4,18 @@
 #
 #   scripts/launch.sh [--config FILE] [--actors N] [--run-dir DIR] [--resume]
 #                     [--no-restart] [--stop-after K]
+#                     [--listen tcp/ADDR:PORT [--remote-actors R]]
 #
-#   --config FILE   run config (default configs/paper.toml: the paper's training)
-#   --actors N      actor processes (default: one per core, nproc)
-#   --run-dir DIR   run directory (default runs/<config>-<date>); with --resume, required
-#   --resume        continue the run in --run-dir from its latest checkpoint
-#   --no-restart    leave a crashed actor dead (its environments drop out)
-#   --stop-after K  stop after iteration K (a budget; --resume continues)
+#   --config FILE        run config (default configs/paper.toml: the paper's training)
+#   --actors N           local actor processes (default: one per core, nproc)
+#   --run-dir DIR        run directory (default runs/<config>-<date>); with --resume, required
+#   --resume             continue the run in --run-dir from its latest checkpoint
+#   --no-restart         leave a crashed actor dead (its environments drop out)
+#   --stop-after K       stop after iteration K (a budget; --resume continues)
+#   --listen ENDPOINT    also take R actors from other hosts over Zenoh
+#                        (scripts/launch-actors.sh --connect ENDPOINT there);
+#                        builds with --features zenoh; --actors may be 0
+#   --remote-actors R    remote actor slots (default 1)
 #
 # Ctrl-C stops every process cleanly. The exit status is the learner's.
 set -euo pipefail
@@ -20,6 +25,8 @@ actors="$(nproc)"
 run_dir=""
 resume=0
 restart=1
+listen=""
+remote=1
 extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -29,15 +36,30 @@ while [ $# -gt 0 ]; do
     --resume) resume=1; shift ;;
     --no-restart) restart=0; shift ;;
     --stop-after) extra+=(--stop-after "$2"); shift 2 ;;
-    -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
+    --listen) listen="$2"; shift 2 ;;
+    --remote-actors) remote="$2"; shift 2 ;;
+    -h|--help) sed -n '2,21p' "$0"; exit 0 ;;
     *) echo "launch.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
   esac
 done
-case "$actors" in ''|*[!0-9]*|0) echo "launch.sh: --actors must be a positive number" >&2; exit 2 ;; esac
+case "$actors" in ''|*[!0-9]*) echo "launch.sh: --actors must be a number" >&2; exit 2 ;; esac
+case "$remote" in ''|*[!0-9]*|0) echo "launch.sh: --remote-actors must be a positive number" >&2; exit 2 ;; esac
+if [ -z "$listen" ] && [ "$actors" = 0 ]; then
+  echo "launch.sh: --actors 0 needs --listen (remote actors)" >&2; exit 2
+fi
+# Actor ids: 0..actors are local, the remote slots follow.
+total="$actors"
+remote_args=()
+features=()
+if [ -n "$listen" ]; then
+  total=$((actors + remote))
+  remote_args=(--listen "$listen" --remote-actors "$remote")
+  features=(--features learner/zenoh,actor/zenoh)
+fi
 
 # FAM_HGNN_BIN names a folder of already built binaries (the tests use it).
 if [ -z "${FAM_HGNN_BIN:-}" ]; then
-  cargo build --release --quiet --manifest-path "$root/Cargo.toml" -p learner -p actor
+  cargo build --release --quiet --manifest-path "$root/Cargo.toml" -p learner -p actor "${features[@]}"
 fi
 bin="${FAM_HGNN_BIN:-$root/target/release}"
 
@@ -53,7 +75,7 @@ else
 fi
 # One run id per launch: every service and node of the run lives under it.
 run_id="launch-$$-$(date +%s)"
-echo "launch.sh: run directory $run_dir (run id $run_id, $actors actors)"
+echo "launch.sh: run directory $run_dir (run id $run_id, $actors local actors${listen:+, $remote remote via $listen})"
 
 pids=()
 stopping=0
@@ -64,7 +86,7 @@ stop_all() {
 trap stop_all INT TERM
 
 "$bin/learner" train "${learner_args[@]}" --transport shm --run-id "$run_id" --actors "$actors" \
-  --no-progress "${extra[@]}" &
+  "${remote_args[@]}" --no-progress "${extra[@]}" &
 learner=$!
 pids+=("$learner")
 
@@ -73,7 +95,7 @@ for ((k = 0; k < actors; k++)); do
   (
     trap 'kill -TERM "$child" 2>/dev/null; wait "$child"; exit 0' TERM INT
     while :; do
-      "$bin/actor" --config "$config" run --run "$run_id" --actor-id "$k" --actors "$actors" &
+      "$bin/actor" --config "$config" run --run "$run_id" --actor-id "$k" --actors "$total" &
       child=$!
       status=0
       wait "$child" || status=$?

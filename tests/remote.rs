@@ -3,15 +3,17 @@
 //! `configs/smoke.toml` (run for 400 iterations): the link is cut mid-run
 //! and restored. Needs root
 //! and iproute2; skipped with a message where a namespace cannot be made.
-//! Built only with `--features zenoh` (the README's test command has it).
+//! The processes are started by the two scripts of the README's two-host
+//! recipe. Built only with `--features zenoh` (the README's test command
+//! has it).
 
 use std::io::Write;
 use std::net::{Ipv4Addr, TcpListener};
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-use e2e::{assert_run_gone, bin_dir, column, command, root, run_id, temp_dir, wait_for, wait_until};
+use e2e::{assert_run_gone, bin_dir, column, command, root, temp_dir, wait_for, wait_until};
 
 /// A network namespace and the veth pair that joins it to this one; both
 /// removed on drop.
@@ -84,13 +86,22 @@ impl Drop for Netns {
     }
 }
 
-/// A child process killed if the test fails before it exits.
+/// A script in a process group of its own, the whole group killed if the
+/// test fails before the script exits.
 struct Reaped(std::process::Child);
+
+impl Reaped {
+    fn spawn(command: &mut Command) -> Self {
+        use std::os::unix::process::CommandExt;
+        Self(command.process_group(0).spawn().unwrap())
+    }
+}
 
 impl Drop for Reaped {
     fn drop(&mut self) {
         if self.0.try_wait().ok().flatten().is_none() {
-            let _ = self.0.kill();
+            let group = format!("-{}", self.0.id());
+            let _ = Command::new("kill").args(["-KILL", "--", &group]).status();
             let _ = self.0.wait();
         }
     }
@@ -98,11 +109,13 @@ impl Drop for Reaped {
 
 /// Removes what a failed test's killed processes left of the run in shared
 /// memory (dropped after the processes, which are declared later).
-struct CleanupOnDrop(String);
+struct CleanupOnDrop(Option<String>);
 
 impl Drop for CleanupOnDrop {
     fn drop(&mut self) {
-        let _ = command("actor").args(["cleanup", "--run", &self.0]).output();
+        if let Some(run) = &self.0 {
+            let _ = command("actor").args(["cleanup", "--run", run]).output();
+        }
     }
 }
 
@@ -128,8 +141,6 @@ fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
         }
     };
     let dir = temp_dir("remote");
-    let run = run_id("remote");
-    let _cleanup = CleanupOnDrop(run.clone());
     let run_dir = dir.join("run");
     let port = TcpListener::bind((ns.host_ip, 0))
         .unwrap()
@@ -147,58 +158,46 @@ fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
     );
     let config = dir.join("smoke-longer.toml");
     std::fs::write(&config, longer).unwrap();
-    let learner_log = dir.join("learner.log");
+    let mut cleanup = CleanupOnDrop(None);
+    let launch_out = dir.join("launch.out");
+    let err = dir.join("launch.err");
 
-    let mut learner = Reaped(
-        command("learner")
-            .args(["train", "--config"])
+    // The two-host recipe of the README: launch.sh --listen on this host,
+    // launch-actors.sh --connect on the other one.
+    let mut launch = Reaped::spawn(
+        Command::new(root().join("scripts/launch.sh"))
+            .env("FAM_HGNN_BIN", bin_dir())
+            .arg("--config")
             .arg(&config)
             .arg("--run-dir")
             .arg(&run_dir)
-            .args([
-                "--no-progress",
-                "--transport",
-                "shm",
-                "--run-id",
-                &run,
-                "--actors",
-                "1",
-            ])
-            .args([
-                "--listen",
-                &endpoint,
-                "--remote-actors",
-                "1",
-                "--absent-after",
-                "1",
-            ])
-            .stdout(std::fs::File::create(&learner_log).unwrap())
-            .stderr(std::fs::File::create(dir.join("learner.err")).unwrap())
-            .spawn()
-            .unwrap(),
-    );
-    let mut local = Reaped(
-        command("actor")
-            .arg("--config")
-            .arg(&config)
-            .args(["run", "--run", &run, "--actor-id", "0", "--actors", "2"])
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(dir.join("local.err")).unwrap())
-            .spawn()
-            .unwrap(),
+            .args(["--actors", "1", "--listen", &endpoint, "--remote-actors", "1"])
+            .stdout(std::fs::File::create(&launch_out).unwrap())
+            .stderr(std::fs::File::create(&err).unwrap()),
     );
     let remote_log = dir.join("remote.err");
-    let mut remote = Reaped(
+    let mut remote = Reaped::spawn(
         Command::new("ip")
             .args(["netns", "exec", &ns.name])
-            .arg(bin_dir().join("actor"))
-            .args(["connect", "--connect", &endpoint])
+            .arg(root().join("scripts/launch-actors.sh"))
+            .args(["--connect", &endpoint, "--actors", "1", "--no-restart"])
+            .env("FAM_HGNN_BIN", bin_dir())
             .stdout(std::fs::File::create(dir.join("remote.out")).unwrap())
-            .stderr(std::fs::File::create(&remote_log).unwrap())
-            .spawn()
-            .unwrap(),
+            .stderr(std::fs::File::create(&remote_log).unwrap()),
     );
-    let err = dir.join("learner.err");
+    wait_until(Duration::from_secs(20), "launch.sh to name the run", || {
+        log_has(&launch_out, "(run id ")
+    });
+    let text = std::fs::read_to_string(&launch_out).unwrap();
+    let run = text
+        .split("(run id ")
+        .nth(1)
+        .unwrap()
+        .split(',')
+        .next()
+        .unwrap()
+        .to_string();
+    cleanup.0 = Some(run.clone());
 
     wait_until(Duration::from_secs(60), "the remote actor to join", || {
         log_has(&err, "1 of 1 remote actors joined")
@@ -228,13 +227,17 @@ fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
         noticed < Duration::from_secs(6),
         "the cut was noticed after {noticed:?}"
     );
-    let at_cut = rows(&run_dir);
+    wait_until(
+        Duration::from_secs(30),
+        "the learner to give the remote actor up",
+        || log_has(&err, "go on without environments 4..8"),
+    );
+    let at_gone = rows(&run_dir);
     wait_until(
         Duration::from_secs(30),
         "iterations without the remote actor",
-        || rows(&run_dir) >= at_cut + 3,
+        || rows(&run_dir) >= at_gone + 3,
     );
-    assert!(log_has(&err, "go on without environments 4..8"));
 
     // Restore it: the same actor process rejoins without a restart.
     ns.set_link(true);
@@ -257,21 +260,25 @@ fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
         "the remote actor's environments are back in the last iteration: {per_iteration:?}"
     );
 
-    let status = wait_for(&mut learner.0, Duration::from_secs(300), "the learner");
-    assert!(
-        status.success(),
-        "learner: {status}\n{}",
-        std::fs::read_to_string(&err).unwrap_or_default()
-    );
+    let status = wait_for(&mut launch.0, Duration::from_secs(300), "launch.sh");
+    let log = std::fs::read_to_string(&err).unwrap_or_default();
+    assert!(status.success(), "launch.sh: {status}\n{log}");
     assert_eq!(rows(&run_dir), 400, "the run completes");
-    assert!(wait_for(&mut local.0, Duration::from_secs(20), "the local actor").success());
-    let remote_status = wait_for(&mut remote.0, Duration::from_secs(20), "the remote actor");
+    assert!(log.contains("actor 0: the learner finished the run"), "{log}");
+    let remote_status = wait_for(&mut remote.0, Duration::from_secs(20), "launch-actors.sh");
+    let remote_text = std::fs::read_to_string(&remote_log).unwrap_or_default();
     assert!(
         remote_status.success(),
-        "remote actor: {remote_status}\n{}",
-        std::fs::read_to_string(&remote_log).unwrap_or_default()
+        "launch-actors.sh: {remote_status}\n{remote_text}"
     );
-    assert!(log_has(&remote_log, "the learner finished the run"));
+    assert!(
+        remote_text.contains("remote actor 1: the learner finished the run"),
+        "{remote_text}"
+    );
+    assert!(
+        !remote_text.contains("starting it again"),
+        "the remote actor rejoined without a restart"
+    );
     assert_run_gone(&run);
     drop(ns);
     let _ = std::fs::remove_dir_all(&dir);
