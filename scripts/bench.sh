@@ -7,7 +7,8 @@
 #   --quick     short measurements (about a minute): checks the script, not for quoting
 #   --out FILE  the report to write (default BENCHMARKS.md; plots go to bench/ beside it)
 #
-# Sections: 1 the world (bench-env), 2 transport latency (bench-transport),
+# Sections: 1 the world (bench-env), 2 transport latency (bench-transport;
+# 2b a remote actor's chunk over Zenoh, bench-zenoh),
 # 3 collection throughput against actors (bench-collect), 4 the learner
 # (bench-update and the iteration split of section 5's run), 5 end to end
 # (scripts/launch.sh on configs/paper.toml for a fixed number of iterations).
@@ -27,7 +28,8 @@ case "$out" in /*) ;; *) out="$PWD/$out" ;; esac
 plots="$(dirname "$out")/bench"
 
 if [ -z "${FAM_HGNN_BIN:-}" ]; then
-  cargo build --release --quiet --manifest-path "$root/Cargo.toml" -p learner -p actor
+  cargo build --release --quiet --manifest-path "$root/Cargo.toml" -p learner -p actor \
+    --features learner/zenoh,actor/zenoh
 fi
 bin="${FAM_HGNN_BIN:-$root/target/release}"
 cores="$(nproc)"
@@ -62,6 +64,15 @@ record transport "learner bench-transport --messages 10000 --actors $cores --jso
 if command -v taskset > /dev/null; then
   record transport_one_core "taskset -c 0 learner bench-transport --messages 10000 --actors $cores --json"
   taskset -c 0 "$bin/learner" bench-transport --messages 10000 --actors "$cores" --json > "$work/transport-one-core.json"
+fi
+
+# A remote actor's chunk over Zenoh, across a veth link into a network
+# namespace (root needed; loopback TCP otherwise, and the report says so).
+zenoh_messages=2000
+[ "$quick" = 1 ] && zenoh_messages=300
+record zenoh "learner bench-zenoh --messages $zenoh_messages --stream $zenoh_messages --json"
+if ! "$bin/learner" bench-zenoh --messages "$zenoh_messages" --stream "$zenoh_messages" --json > "$work/zenoh.json"; then
+  say "no Zenoh measurement (a learner built without --features zenoh?)"; rm -f "$work/zenoh.json"
 fi
 
 say "[3/5] collection throughput, actors $collect_actors x environments $collect_envs"

@@ -8,83 +8,14 @@
 //! has it).
 
 use std::io::Write;
-use std::net::{Ipv4Addr, TcpListener};
+use std::net::TcpListener;
 use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use learner::netns::Netns;
+
 use e2e::{assert_run_gone, bin_dir, column, command, root, temp_dir, wait_for, wait_until};
-
-/// A network namespace and the veth pair that joins it to this one; both
-/// removed on drop.
-struct Netns {
-    name: String,
-    host_if: String,
-    host_ip: Ipv4Addr,
-}
-
-fn ip(args: &[&str]) -> Result<(), String> {
-    let out = Command::new("ip")
-        .args(args)
-        .output()
-        .map_err(|e| format!("ip: {e}"))?;
-    if out.status.success() {
-        Ok(())
-    } else {
-        Err(format!(
-            "ip {}: {}",
-            args.join(" "),
-            String::from_utf8_lossy(&out.stderr).trim()
-        ))
-    }
-}
-
-impl Netns {
-    fn create() -> Result<Self, String> {
-        let pid = std::process::id();
-        let subnet = 10 + pid % 240;
-        let ns = Netns {
-            name: format!("fam-e2e-{pid}"),
-            host_if: format!("fh{pid}"),
-            host_ip: Ipv4Addr::new(10, 213, subnet as u8, 1),
-        };
-        let peer_if = format!("fn{pid}");
-        let peer_ip = format!("10.213.{subnet}.2/24");
-        let host_cidr = format!("{}/24", ns.host_ip);
-        ip(&["netns", "add", &ns.name])?;
-        // From here on, drop removes whatever was made.
-        ip(&[
-            "link",
-            "add",
-            &ns.host_if,
-            "type",
-            "veth",
-            "peer",
-            "name",
-            &peer_if,
-        ])?;
-        ip(&["link", "set", &peer_if, "netns", &ns.name])?;
-        ip(&["addr", "add", &host_cidr, "dev", &ns.host_if])?;
-        ip(&["link", "set", &ns.host_if, "up"])?;
-        ip(&[
-            "netns", "exec", &ns.name, "ip", "addr", "add", &peer_ip, "dev", &peer_if,
-        ])?;
-        ip(&["netns", "exec", &ns.name, "ip", "link", "set", &peer_if, "up"])?;
-        ip(&["netns", "exec", &ns.name, "ip", "link", "set", "lo", "up"])?;
-        Ok(ns)
-    }
-
-    fn set_link(&self, up: bool) {
-        ip(&["link", "set", &self.host_if, if up { "up" } else { "down" }]).unwrap();
-    }
-}
-
-impl Drop for Netns {
-    fn drop(&mut self) {
-        let _ = ip(&["link", "del", &self.host_if]);
-        let _ = ip(&["netns", "del", &self.name]);
-    }
-}
 
 /// A script in a process group of its own, the whole group killed if the
 /// test fails before the script exits.
@@ -129,7 +60,7 @@ fn rows(run_dir: &Path) -> usize {
 
 #[test]
 fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
-    let ns = match Netns::create() {
+    let ns = match Netns::create("e2e") {
         Ok(ns) => ns,
         Err(e) => {
             let _ = writeln!(
@@ -177,9 +108,7 @@ fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
     );
     let remote_log = dir.join("remote.err");
     let mut remote = Reaped::spawn(
-        Command::new("ip")
-            .args(["netns", "exec", &ns.name])
-            .arg(root().join("scripts/launch-actors.sh"))
+        ns.command(root().join("scripts/launch-actors.sh"))
             .args(["--connect", &endpoint, "--actors", "1", "--no-restart"])
             .env("FAM_HGNN_BIN", bin_dir())
             .stdout(std::fs::File::create(dir.join("remote.out")).unwrap())
@@ -215,7 +144,7 @@ fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
 
     // Cut the link: the learner notices within a few seconds and goes on.
     let cut = Instant::now();
-    ns.set_link(false);
+    ns.set_link(false).unwrap();
     wait_until(Duration::from_secs(10), "the learner to notice the cut", || {
         log_has(
             &err,
@@ -240,7 +169,7 @@ fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
     );
 
     // Restore it: the same actor process rejoins without a restart.
-    ns.set_link(true);
+    ns.set_link(true).unwrap();
     wait_until(Duration::from_secs(30), "the remote actor to come back", || {
         log_has(&err, &format!("remote actor 1 of run {run} is back\n"))
     });
@@ -282,4 +211,21 @@ fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
     assert_run_gone(&run);
     drop(ns);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bench_zenoh_measures_a_chunk_across_the_link() {
+    let out = command("learner")
+        .args(["bench-zenoh", "--messages", "300", "--stream", "200", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["latency"]["count"], 200, "300 messages less the warm-up of 100");
+    assert_eq!(r["chunk_bytes"], 48 + 256 * 1760);
+    let p50 = r["latency"]["p50_us"].as_f64().unwrap();
+    let p99 = r["latency"]["p99_us"].as_f64().unwrap();
+    assert!(p50 > 0.0 && p99 >= p50, "{r}");
+    assert!(r["chunks_per_s"].as_f64().unwrap() > 0.0, "{r}");
+    assert!(r["link"].as_str().unwrap().contains("namespace") || r["link"] == "loopback TCP");
 }

@@ -166,6 +166,11 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
     plot_latency(&latency_png, &series)?;
     writeln!(md, "\n![latency percentiles]({})\n", rel(&latency_png))?;
 
+    // 2b. Zenoh: a remote actor's chunk.
+    if let Ok(z) = read_json::<Value>(&dir.join("zenoh.json")) {
+        write_zenoh(&mut md, &z, &t, &cmd("zenoh"))?;
+    }
+
     // 3. Collection throughput.
     let points: Vec<Value> = read_json::<Value>(&dir.join("collect.json"))?
         .as_array()
@@ -314,6 +319,55 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
         writeln!(md, "{}", text.trim_end())?;
     }
     std::fs::write(out, md).with_context(|| format!("cannot write {}", out.display()))?;
+    Ok(())
+}
+
+/// The Zenoh subsection: a remote actor's chunk beside the local transports.
+fn write_zenoh(md: &mut String, z: &Value, local: &Value, command: &str) -> anyhow::Result<()> {
+    writeln!(
+        md,
+        "### 2b. A remote actor's chunk over Zenoh\n\nCommand: `{command}`\n\n\
+         The same full chunk ({} bytes) from a remote actor to the learner the way a run sends it (its byte \
+         view, `put` with blocking congestion control, decoded and layout-checked on arrival), over {}. One at \
+         a time (acknowledged before the next, as above) for the latency; back to back for the throughput. \
+         Beside it the unpinned local figures of the table above; their rate is one message at a time \
+         (1 / mean latency), the only way they were measured.\n",
+        num(z, "chunk_bytes")?,
+        z["link"].as_str().unwrap_or("?")
+    )?;
+    writeln!(
+        md,
+        "| transport | p50 (us) | p90 | p99 | p99.9 | max | one at a time (chunks/s) | back to back (chunks/s) | back to back (MB/s) |"
+    )?;
+    writeln!(md, "|---|---:|---:|---:|---:|---:|---:|---:|---:|")?;
+    let rows = [
+        ("iceoryx2 (this host)", &local["chunk"]["iceoryx2"], None),
+        ("Unix socket (this host)", &local["chunk"]["uds"], None),
+        ("Zenoh (TCP, across the link)", &z["latency"], Some(z)),
+    ];
+    for (label, p, stream) in rows {
+        let mean = num(p, "mean_us")?;
+        let (cps, mbps) = match stream {
+            Some(z) => (thousands(num(z, "chunks_per_s")?), thousands(num(z, "mb_per_s")?)),
+            None => ("-".to_string(), "-".to_string()),
+        };
+        writeln!(
+            md,
+            "| {label} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {cps} | {mbps} |",
+            num(p, "p50_us")?,
+            num(p, "p90_us")?,
+            num(p, "p99_us")?,
+            num(p, "p999_us")?,
+            num(p, "max_us")?,
+            thousands(1e6 / mean.max(1e-9))
+        )?;
+    }
+    writeln!(
+        md,
+        "\nA run sends one chunk per environment every 256 steps (about 60 ms at the paper config's pace), so \
+         even the remote path's median is a small fraction of the time between chunks; the back-to-back rate \
+         bounds how many remote actors one learner can take.\n"
+    )?;
     Ok(())
 }
 

@@ -16,6 +16,7 @@ pub mod gae;
 pub mod gather;
 pub mod loss;
 pub mod metrics;
+pub mod netns;
 pub mod plot;
 pub mod ppo;
 pub mod results;
@@ -24,5 +25,7 @@ pub mod shm_source;
 pub mod source;
 pub mod train;
 pub mod transport_bench;
+#[cfg(feature = "zenoh")]
+pub mod zenoh_bench;
 #[cfg(feature = "zenoh")]
 pub mod zenoh_source;

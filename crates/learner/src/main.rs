@@ -117,6 +117,38 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Latency and throughput of a chunk from a remote actor over Zenoh,
+    /// across a veth link into a network namespace (needs root; loopback
+    /// TCP otherwise) and a build with `--features zenoh`.
+    BenchZenoh {
+        /// Chunks sent one at a time (the first --warmup not timed).
+        #[arg(long, default_value_t = 2_000)]
+        messages: usize,
+        /// Chunks sent one at a time before the timing starts.
+        #[arg(long, default_value_t = 100)]
+        warmup: usize,
+        /// Chunks then sent back to back, for the throughput.
+        #[arg(long, default_value_t = 2_000)]
+        stream: usize,
+        /// Measure over loopback TCP, without a network namespace.
+        #[arg(long)]
+        loopback: bool,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The sender of bench-zenoh.
+    #[command(hide = true)]
+    BenchZenohPeer {
+        #[arg(long)]
+        connect: String,
+        #[arg(long)]
+        run: String,
+        #[arg(long)]
+        messages: usize,
+        #[arg(long)]
+        stream: usize,
+    },
     /// Writes RESULTS.md and its plots from the experiments of scripts/reproduce.sh.
     Results {
         /// The folder of experiments (one sub-folder each, and apf.json).
@@ -319,6 +351,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::BenchZenoh {
+            messages,
+            warmup,
+            stream,
+            loopback,
+            json,
+        } => bench_zenoh(messages, warmup, stream, loopback, json),
+        Command::BenchZenohPeer {
+            connect,
+            run,
+            messages,
+            stream,
+        } => bench_zenoh_peer(&connect, &run, messages, stream),
         Command::Results { dir, out, plots } => {
             learner::results::write_results(&dir, &out, &plots)?;
             actor::say!("wrote {}", out.display());
@@ -425,4 +470,41 @@ fn remote_train(
         "--listen needs a learner built with Zenoh: `cargo build --release -p learner -p actor --features zenoh` \
          (scripts/launch.sh --listen does it)"
     )
+}
+
+#[cfg(feature = "zenoh")]
+fn bench_zenoh(
+    messages: usize,
+    warmup: usize,
+    stream: usize,
+    loopback: bool,
+    json: bool,
+) -> anyhow::Result<()> {
+    let r = learner::zenoh_bench::run(messages, warmup, stream, !loopback)?;
+    if json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        let p = &r.latency;
+        println!(
+            "chunk over Zenoh ({}): p50 {:.1} us  p99 {:.1} us  p99.9 {:.1} us  max {:.1} us  ({} messages); \
+             back to back {:.0} chunks/s, {:.0} MB/s",
+            r.link, p.p50_us, p.p99_us, p.p999_us, p.max_us, p.count, r.chunks_per_s, r.mb_per_s
+        );
+    }
+    Ok(())
+}
+
+#[cfg(feature = "zenoh")]
+fn bench_zenoh_peer(connect: &str, run: &str, messages: usize, stream: usize) -> anyhow::Result<()> {
+    learner::zenoh_bench::peer(connect, run, messages, stream)
+}
+
+#[cfg(not(feature = "zenoh"))]
+fn bench_zenoh(_: usize, _: usize, _: usize, _: bool, _: bool) -> anyhow::Result<()> {
+    anyhow::bail!("bench-zenoh needs a learner built with `--features zenoh`")
+}
+
+#[cfg(not(feature = "zenoh"))]
+fn bench_zenoh_peer(_: &str, _: &str, _: usize, _: usize) -> anyhow::Result<()> {
+    anyhow::bail!("bench-zenoh-peer needs a learner built with `--features zenoh`")
 }
