@@ -90,6 +90,11 @@ pub struct PpoConfig {
     pub vf_coef: f32,
     /// Entropy coefficient.
     pub ent_coef: f32,
+    /// Action-bound loss coefficient (not the paper's: 0). Adds
+    /// `bound_coef * mean(sum_k relu(|mean_k| - 1)^2)`, rl_games' bounds
+    /// loss, which keeps the Gaussian's mean inside the action bounds where
+    /// the deterministic policy (the mean, clipped) acts like the trained one.
+    pub bound_coef: f32,
     /// Global gradient-norm clip.
     pub max_grad_norm: f32,
     /// Iterations of collect-then-update.
@@ -112,6 +117,7 @@ impl Default for PpoConfig {
             clip_range: 0.2,
             vf_coef: 0.5,
             ent_coef: 0.0,
+            bound_coef: 0.0,
             max_grad_norm: 0.5,
             iterations: 300,
         }
@@ -519,6 +525,7 @@ impl Config {
         positive("ppo.clip_range", p.clip_range)?;
         non_negative("ppo.vf_coef", p.vf_coef)?;
         non_negative("ppo.ent_coef", p.ent_coef)?;
+        non_negative("ppo.bound_coef", p.bound_coef)?;
         positive("ppo.max_grad_norm", p.max_grad_norm)?;
         at_least_one("run.checkpoint_every", self.run.checkpoint_every)?;
         Ok(())

@@ -37,6 +37,13 @@ pub fn approx_kl(log_ratio: &[f32]) -> f32 {
     (sum / log_ratio.len() as f64) as f32
 }
 
+/// The action-bound loss of a minibatch's Gaussian means `[M, A]`:
+/// `mean over M of sum over A of relu(|mean| - 1)^2` (zero inside the bounds).
+pub fn bound_loss(mean: &Tensor) -> Result<Tensor> {
+    let excess = (mean.abs()? - 1.0)?.relu()?;
+    excess.sqr()?.sum(1)?.mean_all()
+}
+
 /// Builds the loss. `log_prob` and `value` come from the current parameters
 /// (with gradients); the rest are the minibatch's constants, all `[M]`;
 /// `entropy` is the policy's entropy (a scalar tensor) when `ent_coef != 0`.
@@ -124,6 +131,25 @@ mod tests {
             "{} vs {kl}",
             out.approx_kl
         );
+    }
+
+    #[test]
+    fn the_bound_loss_counts_only_the_excess_beyond_the_bounds() {
+        let mean = Tensor::from_vec(vec![0.5f32, 1.5, -2.0, 1.0], (2, 2), &candle_core::Device::Cpu).unwrap();
+        // (0 + 0.25) and (1 + 0), averaged over the 2 rows.
+        let v = bound_loss(&mean).unwrap().to_scalar::<f32>().unwrap();
+        assert!((v - 0.625).abs() < 1e-6, "{v}");
+        let var = candle_core::Var::from_tensor(&mean).unwrap();
+        let grads = bound_loss(var.as_tensor()).unwrap().backward().unwrap();
+        let g = grads
+            .get(var.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        // d/dm = 2 * excess * sign(m) / rows.
+        assert_eq!(g, vec![0.0, 0.5, -1.0, 0.0]);
     }
 
     #[test]

@@ -15,7 +15,7 @@ use rand_pcg::Pcg64Mcg;
 use std::time::Instant;
 
 use crate::adam::{clip_global_norm, Adam};
-use crate::loss::{minibatch_loss, normalize_advantages};
+use crate::loss::{bound_loss, minibatch_loss, normalize_advantages};
 use crate::rollout::RolloutBuffer;
 
 /// What an update reports (means over the minibatches that were evaluated).
@@ -105,6 +105,11 @@ pub fn update(
                 cfg.vf_coef,
                 Some((&entropy, cfg.ent_coef)),
             )?;
+            let total = if cfg.bound_coef > 0.0 {
+                (&loss.loss + (bound_loss(&out.mean)? * cfg.bound_coef as f64)?)?
+            } else {
+                loss.loss.clone()
+            };
             let phase = lap(phase, &mut sums.times.forward_s);
             evaluated += 1;
             sums.policy_loss += loss.policy_loss;
@@ -116,7 +121,7 @@ pub fn update(
                 break 'epochs;
             }
 
-            let grads = loss.loss.backward()?;
+            let grads = total.backward()?;
             let phase = lap(phase, &mut sums.times.backward_s);
             let mut flat = model.params.flat_grads(&grads)?;
             sums.grad_norm += clip_global_norm(&mut flat, cfg.max_grad_norm);
