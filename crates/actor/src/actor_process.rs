@@ -12,7 +12,9 @@ use anyhow::{bail, Context};
 use iceoryx2::prelude::*;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use model::ActorCritic;
-use shm_types::{flags, ChunkHeader, TrajectoryChunk, Transition, CHUNK_CAPACITY, LAYOUT_VERSION};
+use shm_types::{
+    flags, ChunkHeader, TrajectoryChunk, Transition, WeightsMessage, CHUNK_CAPACITY, LAYOUT_VERSION,
+};
 
 use crate::collector::{env_share, Collector, StepRecord, TransitionSink};
 use crate::config::Config;
@@ -152,6 +154,21 @@ pub(crate) fn transition_of(obs: &GraphObservation, s: &StepRecord) -> Transitio
     }
 }
 
+/// Loads the learner's weights into `model` (whose parameter layout hash is
+/// `hash`), refusing another layout.
+pub(crate) fn load_weights(model: &ActorCritic, hash: u64, w: &WeightsMessage) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        w.param_layout_hash == hash && w.valid().len() == model.params.len(),
+        "the learner's policy has another parameter layout ({:016x}, {} values) than this actor's \
+         ({hash:016x}, {}): are both built from the same sources and config?",
+        w.param_layout_hash,
+        w.len,
+        model.params.len()
+    );
+    model.params.set_flat(w.valid())?;
+    Ok(())
+}
+
 /// The chunk header of each of `collector`'s environments for policy
 /// `version` (sequence, length and values are filled at each send).
 pub(crate) fn chunk_headers(
@@ -255,15 +272,7 @@ pub fn run_actor(config: &Config, opts: &ActorOptions) -> anyhow::Result<ActorEx
                     return Ok(ActorExit::Finished);
                 }
                 if last_version.is_none_or(|v| w.version > v) {
-                    anyhow::ensure!(
-                        w.param_layout_hash == hash && w.valid().len() == model.params.len(),
-                        "the learner's policy has another parameter layout ({:016x}, {} values) than this actor's \
-                         ({hash:016x}, {}): are both built from the same config?",
-                        w.param_layout_hash,
-                        w.len,
-                        model.params.len()
-                    );
-                    model.params.set_flat(w.valid())?;
+                    load_weights(&model, hash, w)?;
                     newest = Some(w.version);
                 }
             }

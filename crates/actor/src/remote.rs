@@ -26,7 +26,7 @@ use shm_types::{TrajectoryChunk, Transition, WeightsMessage, CHUNK_CAPACITY, LAY
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
-use crate::actor_process::{chunk_headers, transition_of, ActorExit};
+use crate::actor_process::{chunk_headers, load_weights, transition_of, ActorExit};
 use crate::collector::{env_share, Collector, StepRecord, TransitionSink};
 use crate::config::Config;
 use crate::observation::GraphObservation;
@@ -268,15 +268,7 @@ pub fn run_remote_actor(opts: &RemoteOptions) -> anyhow::Result<ActorExit> {
                     return Ok(ActorExit::Finished);
                 }
                 if last_version.is_none_or(|v| w.version > v) {
-                    anyhow::ensure!(
-                        w.param_layout_hash == hash && w.valid().len() == model.params.len(),
-                        "the learner's policy has another parameter layout ({:016x}, {} values) than this actor's \
-                         ({hash:016x}, {}): are both built from the same sources?",
-                        w.param_layout_hash,
-                        w.len,
-                        model.params.len()
-                    );
-                    model.params.set_flat(w.valid())?;
+                    load_weights(&model, hash, &w)?;
                     break w.version;
                 }
             }
