@@ -34,12 +34,33 @@ fn ip(args: &[&str]) -> Result<(), String> {
     }
 }
 
+/// A third octet `X` of `10.213.X.0/24` that no interface of this host uses
+/// yet, starting from one derived from `pid` (two namespaces made at once
+/// by different processes rarely meet; an address in use never is taken).
+fn free_subnet(pid: u32) -> Result<u8, String> {
+    let out = Command::new("ip")
+        .args(["-o", "-4", "addr", "show"])
+        .output()
+        .map_err(|e| format!("ip: {e}"))?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let used: Vec<u8> = text
+        .split_whitespace()
+        .filter_map(|w| w.strip_prefix("10.213."))
+        .filter_map(|rest| rest.split('.').next()?.parse().ok())
+        .collect();
+    (0..250u32)
+        .map(|k| ((pid + k) % 250 + 1) as u8)
+        .find(|x| !used.contains(x))
+        .ok_or_else(|| "every subnet of 10.213.0.0/16 is in use".to_string())
+}
+
 impl Netns {
     /// A fresh namespace named after `tag` and this process, with a /24 of
     /// `10.213.0.0/16` of its own; the error says why it cannot be made.
+    /// `tag` tells apart the namespaces of one process (4 characters count).
     pub fn create(tag: &str) -> Result<Self, String> {
         let pid = std::process::id();
-        let subnet = (pid % 250) as u8 + 1;
+        let subnet = free_subnet(pid)?;
         let id = format!("{}{}", &tag[..tag.len().min(4)], pid % 100_000);
         let ns = Netns {
             name: format!("fam-{tag}-{pid}"),
