@@ -364,9 +364,9 @@ fn write_zenoh(md: &mut String, z: &Value, local: &Value, command: &str) -> anyh
     }
     writeln!(
         md,
-        "\nA run sends one chunk per environment every 256 steps (about 60 ms at the paper config's pace), so \
-         even the remote path's median is a small fraction of the time between chunks; the back-to-back rate \
-         bounds how many remote actors one learner can take.\n"
+        "\nAn environment sends a chunk every 256 steps: one actor of 4 environments collecting at full speed \
+         sends a few hundred chunks per second (section 3), so the back-to-back rate bounds how many such remote \
+         actors one link can feed, and the remote median stays well below the time between two chunks.\n"
     )?;
     Ok(())
 }
