@@ -60,7 +60,8 @@ pub struct ZenohSource {
     latest_weights: Arc<Mutex<Vec<u8>>>,
     weights: zenoh::pubsub::Publisher<'static>,
     episodes: EpisodeTracker,
-    // Declarations live as long as the source.
+    // Declarations live as long as the source, and go before the session
+    // (fields drop in order).
     _declarations: (
         zenoh::pubsub::Subscriber<()>,
         zenoh::pubsub::Subscriber<()>,
@@ -68,7 +69,7 @@ pub struct ZenohSource {
         zenoh::query::Queryable<()>,
         zenoh::liveliness::LivelinessToken,
     ),
-    session: zenoh::Session,
+    _session: zenoh::Session,
 }
 
 impl ZenohSource {
@@ -221,7 +222,7 @@ impl ZenohSource {
             weights,
             episodes: EpisodeTracker::new(config.ppo.n_envs),
             _declarations: (liveliness, chunk_sub, join, weights_query, token),
-            session,
+            _session: session,
         };
         source.wait_for_remote(listen, join_wait);
         Ok(source)
@@ -359,7 +360,6 @@ impl TransitionSource for ZenohSource {
         while Instant::now() < deadline && self.alive().iter().any(|&a| a) {
             std::thread::sleep(WAIT_SLICE / 2);
         }
-        let _ = &self.session;
         Ok(())
     }
 
