@@ -7,13 +7,16 @@ use e2e::{bin_dir, root, temp_dir};
 fn reproduce_quick_writes_a_complete_results_file_into_its_folder_only() {
     let committed = std::fs::read(root().join("RESULTS.md")).ok();
     let dir = temp_dir("reproduce");
-    let status = std::process::Command::new("bash")
-        .arg(root().join("scripts/reproduce.sh"))
-        .args(["--quick", "--out", dir.to_str().unwrap()])
-        .env("FAM_HGNN_BIN", bin_dir())
-        .status()
-        .unwrap();
-    assert!(status.success());
+    let reproduce_quick = || {
+        let status = std::process::Command::new("bash")
+            .arg(root().join("scripts/reproduce.sh"))
+            .args(["--quick", "--out", dir.to_str().unwrap()])
+            .env("FAM_HGNN_BIN", bin_dir())
+            .status()
+            .unwrap();
+        assert!(status.success());
+    };
+    reproduce_quick();
     let md = std::fs::read_to_string(dir.join("RESULTS.md")).unwrap();
     for needle in [
         "## Size transfer",
@@ -45,13 +48,7 @@ fn reproduce_quick_writes_a_complete_results_file_into_its_folder_only() {
         "the committed RESULTS.md was left alone"
     );
     // A rerun resumes: nothing is trained again, the report is rewritten.
-    let status = std::process::Command::new("bash")
-        .arg(root().join("scripts/reproduce.sh"))
-        .args(["--quick", "--out", dir.to_str().unwrap()])
-        .env("FAM_HGNN_BIN", bin_dir())
-        .status()
-        .unwrap();
-    assert!(status.success());
+    reproduce_quick();
     let log = std::fs::read_to_string(dir.join("runs/reproduce/fam-hgnn-s0/train.log")).unwrap();
     assert_eq!(log.matches("stopped after iteration 2").count(), 2, "{log}");
     assert_eq!(log.matches("new run").count(), 1, "{log}");

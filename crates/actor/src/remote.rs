@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use serde::{Deserialize, Serialize};
-use shm_types::{TrajectoryChunk, Transition, WeightsMessage, CHUNK_CAPACITY, LAYOUT_VERSION};
+use shm_types::{TrajectoryChunk, WeightsMessage, CHUNK_CAPACITY, LAYOUT_VERSION};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
@@ -242,6 +242,15 @@ pub fn run_remote_actor(opts: &RemoteOptions) -> anyhow::Result<ActorExit> {
         config.run.seed
     );
 
+    // One heap chunk per environment, reused every iteration.
+    let mut sink = WireSink {
+        publisher: &publisher,
+        chunks: (0..collector.len())
+            // SAFETY: every bit pattern of a chunk is valid.
+            .map(|_| unsafe { Box::<TrajectoryChunk>::new_zeroed().assume_init() })
+            .collect(),
+        steps_left: 0,
+    };
     let mut last_version: Option<u64> = None;
     let mut learner_seen = Instant::now();
     loop {
@@ -282,20 +291,15 @@ pub fn run_remote_actor(opts: &RemoteOptions) -> anyhow::Result<ActorExit> {
         last_version = Some(version);
         let weights_wait_ns = waiting_since.elapsed().as_nanos() as u64;
 
-        let mut sink = WireSink {
-            publisher: &publisher,
-            chunks: chunk_headers(&collector, k, version, weights_wait_ns)
-                .into_iter()
-                .map(|header| {
-                    // SAFETY: every bit pattern of a chunk is valid.
-                    let mut c = unsafe { Box::<TrajectoryChunk>::new_zeroed().assume_init() };
-                    c.header = header;
-                    c.transitions.fill(Transition::ZERO);
-                    c
-                })
-                .collect(),
-            steps_left: config.ppo.n_steps,
-        };
+        // Fresh headers; the transitions past a header's `len` are never sent.
+        for (chunk, header) in
+            sink.chunks
+                .iter_mut()
+                .zip(chunk_headers(&collector, k, version, weights_wait_ns))
+        {
+            chunk.header = header;
+        }
+        sink.steps_left = config.ppo.n_steps;
         for _ in 0..config.ppo.n_steps {
             collector.step(&model, &mut sink)?;
             sink.steps_left -= 1;

@@ -516,7 +516,7 @@ fn wait_child(mut child: Child) -> anyhow::Result<()> {
 }
 
 /// A full chunk on the heap (never 450 KB on the stack), with recognisable contents.
-fn boxed_chunk() -> Box<TrajectoryChunk> {
+pub(crate) fn boxed_chunk() -> Box<TrajectoryChunk> {
     let mut chunk: Box<MaybeUninit<TrajectoryChunk>> = Box::new_uninit();
     let ptr = chunk.as_mut_ptr();
     // SAFETY: every field is written before assume_init.

@@ -20,12 +20,12 @@ use actor::remote::open_session;
 use anyhow::{bail, Context};
 use hdrhistogram::Histogram;
 use serde::Serialize;
-use shm_types::{monotonic_ns, ChunkHeader, TrajectoryChunk, Transition, CHUNK_CAPACITY, LAYOUT_VERSION};
+use shm_types::{monotonic_ns, TrajectoryChunk};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
 use crate::netns::Netns;
-use crate::transport_bench::Percentiles;
+use crate::transport_bench::{boxed_chunk, Percentiles};
 
 /// How long a side waits for the other before it gives up.
 const PEER_TIMEOUT: Duration = Duration::from_secs(20);
@@ -58,24 +58,6 @@ fn keys(run: &str) -> (String, String) {
         actor::remote::key(run, "bench-chunks"),
         actor::remote::key(run, "bench-ack"),
     )
-}
-
-/// A full chunk with every transition filled (the bytes a run sends).
-fn full_chunk() -> Box<TrajectoryChunk> {
-    // SAFETY: every bit pattern of a chunk is valid.
-    let mut chunk = unsafe { Box::<TrajectoryChunk>::new_zeroed().assume_init() };
-    chunk.header = ChunkHeader {
-        layout_version: LAYOUT_VERSION,
-        len: CHUNK_CAPACITY as u32,
-        ..ChunkHeader::default()
-    };
-    for (i, t) in chunk.transitions.iter_mut().enumerate() {
-        *t = Transition {
-            reward: i as f32,
-            ..Transition::ZERO
-        };
-    }
-    chunk
 }
 
 /// Runs the benchmark: `messages` chunks one at a time (the first `warmup`
@@ -173,7 +155,8 @@ pub fn run(messages: usize, warmup: usize, stream: usize, use_netns: bool) -> an
         }
         ack.put(u64::MAX.to_le_bytes().to_vec()).wait().map_err(zerr)?;
         let seconds = last_arrival.saturating_sub(first_sent.unwrap_or(last_arrival)) as f64 * 1e-9;
-        let bytes = full_chunk().as_bytes().len();
+        // A full chunk's byte view is the whole struct.
+        let bytes = std::mem::size_of::<TrajectoryChunk>();
         Ok(ZenohReport {
             link: link.clone(),
             chunk_bytes: bytes,
@@ -242,7 +225,7 @@ pub fn peer(connect: &str, run: &str, messages: usize, stream: usize) -> anyhow:
         .congestion_control(CongestionControl::Block)
         .wait()
         .map_err(zerr)?;
-    let mut chunk = full_chunk();
+    let mut chunk = boxed_chunk();
     let mut send = |seq: u64| -> anyhow::Result<()> {
         chunk.header.seq = seq;
         chunk.header.sent_at_ns = monotonic_ns();
