@@ -58,6 +58,8 @@ pub struct Config {
     pub ppo: PpoConfig,
     /// The run: seed and bookkeeping.
     pub run: RunConfig,
+    /// Validation during training (not the paper's: off by default).
+    pub validation: ValidationConfig,
 }
 
 /// PPO with Stable-Baselines3 semantics (SPEC section 8, paper Table 4).
@@ -146,6 +148,35 @@ impl Default for RunConfig {
         Self {
             seed: 0,
             checkpoint_every: 1,
+        }
+    }
+}
+
+/// Deterministic evaluation during training on scenes of their own, which
+/// keeps the best checkpoint by validation (Stable-Baselines3's
+/// `EvalCallback`). An observer only: the training itself is the same with
+/// it on or off.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ValidationConfig {
+    /// Validate after every this many iterations (and after the last); 0 turns it off.
+    pub every: usize,
+    /// Episodes per validation.
+    pub episodes: usize,
+    /// Obstacles in the validation scenes.
+    pub obstacles: usize,
+    /// Base seed of the validation scenes (as `actor eval --seed`): keep it
+    /// apart from the evaluation seeds of the reported tables.
+    pub scene_seed: u64,
+}
+
+impl Default for ValidationConfig {
+    fn default() -> Self {
+        Self {
+            every: 10,
+            episodes: 100,
+            obstacles: 7,
+            scene_seed: 1000,
         }
     }
 }
@@ -528,6 +559,21 @@ impl Config {
         non_negative("ppo.bound_coef", p.bound_coef)?;
         positive("ppo.max_grad_norm", p.max_grad_norm)?;
         at_least_one("run.checkpoint_every", self.run.checkpoint_every)?;
+
+        let v = &self.validation;
+        if v.every > 0 {
+            at_least_one("validation.episodes", v.episodes)?;
+            check_obstacle_count("validation.obstacles", v.obstacles)?;
+            if self.model.kind == ModelKind::Mlp && v.obstacles != w.obstacles {
+                return invalid(
+                    "validation.obstacles",
+                    format!(
+                        "must equal world.obstacles ({}) for the MLP baseline, got {}",
+                        w.obstacles, v.obstacles
+                    ),
+                );
+            }
+        }
         Ok(())
     }
 }

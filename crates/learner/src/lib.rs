@@ -4,7 +4,8 @@
 //! iteration of on-policy transitions; [`gae`] turns rewards into advantages;
 //! [`ppo::update`] runs the epochs of minibatch steps ([`loss`], [`adam`]);
 //! [`train`] drives the loop, writes `metrics.csv` and checkpoints, and
-//! resumes; [`plot`] draws the curves.
+//! resumes; [`validation`] keeps the best checkpoint by validation scenes;
+//! [`plot`] draws the curves.
 
 #![deny(missing_docs)]
 
@@ -25,6 +26,7 @@ pub mod shm_source;
 pub mod source;
 pub mod train;
 pub mod transport_bench;
+pub mod validation;
 #[cfg(feature = "zenoh")]
 pub mod zenoh_bench;
 #[cfg(feature = "zenoh")]

@@ -60,7 +60,9 @@ pub(crate) fn band(tables: &[&MetricsTable], column: &str) -> anyhow::Result<Ban
     Ok(b)
 }
 
-/// Draws the return and the success rate against transitions into `out` (PNG).
+/// Draws the return and the success rate against transitions into `out`
+/// (PNG). Where every run has a `validation.csv`, the success panel also
+/// shows the deterministic success on the validation scenes.
 pub fn plot_runs(run_dirs: &[impl AsRef<Path>], out: &Path) -> anyhow::Result<()> {
     if run_dirs.is_empty() {
         bail!("no run directory given");
@@ -69,6 +71,14 @@ pub fn plot_runs(run_dirs: &[impl AsRef<Path>], out: &Path) -> anyhow::Result<()
         .iter()
         .map(|d| MetricsTable::read(&d.as_ref().join("metrics.csv")))
         .collect::<anyhow::Result<_>>()?;
+    let validation: Option<Vec<MetricsTable>> = run_dirs
+        .iter()
+        .map(|d| {
+            let path = d.as_ref().join("validation.csv");
+            path.exists().then(|| MetricsTable::read(&path))
+        })
+        .collect::<Option<anyhow::Result<_>>>()
+        .transpose()?;
     register_font("sans-serif", FontStyle::Normal, FONT)
         .map_err(|_| anyhow::anyhow!("cannot load the plot font"))?;
     let root = BitMapBackend::new(out, (900, 760)).into_drawing_area();
@@ -130,10 +140,29 @@ pub fn plot_runs(run_dirs: &[impl AsRef<Path>], out: &Path) -> anyhow::Result<()
             upper.chain(lower).collect::<Vec<_>>(),
             BLUE.mix(0.18),
         )))?;
-        chart.draw_series(LineSeries::new(
+        let training = chart.draw_series(LineSeries::new(
             b.x.iter().cloned().zip(b.mean.iter().cloned()),
             BLUE.stroke_width(2),
         ))?;
+        if let (Some(tables), "success_rate") = (&validation, column) {
+            training.label("training: last 100 episodes, sampled actions");
+            training.legend(|(x, y)| PathElement::new([(x, y), (x + 18, y)], BLUE.stroke_width(2)));
+            let v = band(&tables.iter().collect::<Vec<_>>(), column)?;
+            let orange = PALETTE[1];
+            let points: Vec<(f64, f64)> = v.x.iter().cloned().zip(v.mean.iter().cloned()).collect();
+            chart
+                .draw_series(LineSeries::new(points.clone(), orange.stroke_width(1)))?
+                .label("validation: deterministic, validation scenes")
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], orange.stroke_width(2)));
+            chart.draw_series(points.into_iter().map(|p| Circle::new(p, 3, orange.filled())))?;
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK.mix(0.3))
+                .label_font(("sans-serif", 13))
+                .draw()?;
+        }
     }
     root.present()
         .with_context(|| format!("cannot write {}", out.display()))?;

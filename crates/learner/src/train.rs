@@ -7,7 +7,9 @@
 //! - `checkpoints/latest.safetensors` (and `iter-NNNNN.safetensors` every
 //!   `run.checkpoint_every` iterations): weights, Adam's moments, and the
 //!   trainer's state (iteration, RNG, the environments mid-episode), so that
-//!   `--resume` continues exactly where the checkpoint left off.
+//!   `--resume` continues exactly where the checkpoint left off;
+//! - with `[validation]` on, `validation.csv` and `checkpoints/best.safetensors`
+//!   (see [`crate::validation`]).
 
 use std::collections::VecDeque;
 use std::io::Write;
@@ -28,6 +30,7 @@ use crate::metrics::{IterationMetrics, MetricsFile};
 use crate::ppo;
 use crate::rollout::{explained_variance, RolloutBuffer};
 use crate::source::{EpisodeRecord, TransitionSource};
+use crate::validation::{best_checkpoint, Validator};
 
 /// Episodes in the moving window of the reported return and success rate.
 pub const EPISODE_WINDOW: usize = 100;
@@ -167,6 +170,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         Run::fresh(config, source)?
     };
     let mut metrics = MetricsFile::open(&dir.join("metrics.csv"), run.state.iteration)?;
+    let mut validator = Validator::open(config, dir, run.state.iteration)?;
     let mut log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -269,6 +273,40 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         }
 
         let iteration = run.state.iteration;
+        // Before the checkpoint: a checkpoint after iteration k implies that
+        // its validation is in validation.csv (a resume redoes both otherwise).
+        if let Some(v) = validator.as_mut().filter(|v| v.is_due(iteration, total)) {
+            let started = Instant::now();
+            let done = v.validate(&run.model, iteration, run.state.transitions)?;
+            if done.is_best {
+                let tmp = dir.join("checkpoints").join("best.safetensors.tmp");
+                run.save(&tmp, source)?;
+                std::fs::rename(&tmp, best_checkpoint(dir))?;
+            }
+            let note = format!(
+                "validation after iteration {iteration}: success {:.0}%, return {:.1} at {} obstacles, {} episodes{} ({:.1} s)",
+                100.0 * done.row.success_rate,
+                done.row.mean_return,
+                done.row.obstacles,
+                done.row.episodes,
+                if done.is_best {
+                    ", the best so far: checkpoints/best.safetensors".to_string()
+                } else {
+                    format!(
+                        "; best {:.0}% after iteration {}",
+                        100.0 * done.best.success_rate,
+                        done.best.iteration
+                    )
+                },
+                started.elapsed().as_secs_f64()
+            );
+            writeln!(log, "{note}")?;
+            if opts.progress {
+                bar.println(&note);
+            } else {
+                actor::say!("{note}");
+            }
+        }
         if iteration % config.run.checkpoint_every == 0 || iteration == last {
             let numbered = dir
                 .join("checkpoints")

@@ -40,13 +40,20 @@ fn repo_file(rel: &str) -> String {
         .into_owned()
 }
 
-/// A config of a few tiny iterations.
+/// A config of a few tiny iterations, validated after each.
 fn tiny_config(dir: &Path) -> String {
-    let path = dir.join("tiny.toml");
+    tiny_config_validated_every(dir, 1)
+}
+
+fn tiny_config_validated_every(dir: &Path, every: usize) -> String {
+    let path = dir.join(format!("tiny-{every}.toml"));
     std::fs::write(
         &path,
-        "[world]\nobstacles = 4\n[ppo]\nn_envs = 3\nn_steps = 128\nminibatch_size = 96\nepochs = 3\n\
-         target_kl = 0.05\niterations = 3\n[run]\nseed = 5\ncheckpoint_every = 1\n",
+        format!(
+            "[world]\nobstacles = 4\n[ppo]\nn_envs = 3\nn_steps = 128\nminibatch_size = 96\nepochs = 3\n\
+             target_kl = 0.05\niterations = 3\n[run]\nseed = 5\ncheckpoint_every = 1\n\
+             [validation]\nevery = {every}\nepisodes = 3\nobstacles = 4\nscene_seed = 77\n"
+        ),
     )
     .unwrap();
     path.to_string_lossy().into_owned()
@@ -128,6 +135,73 @@ fn resuming_after_iteration_k_gives_the_same_iteration_k_plus_one() {
         metrics_without_timing(&resumed)
     );
     assert_eq!(metrics_without_timing(&straight).len(), 3);
+    let validation = |d: &Path| std::fs::read_to_string(d.join("validation.csv")).unwrap();
+    assert_eq!(validation(&straight).lines().count(), 4, "a header and 3 rows");
+    assert_eq!(validation(&straight), validation(&resumed));
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn validation_keeps_the_best_checkpoint_and_leaves_training_alone() {
+    let dir = temp_dir("validation");
+    let run = |config: &str, name: &str| {
+        let run_dir = dir.join(name);
+        ok(&learner(&[
+            "train",
+            "--config",
+            config,
+            "--run-dir",
+            run_dir.to_str().unwrap(),
+            "--no-progress",
+        ]));
+        run_dir
+    };
+    let validated = run(&tiny_config(&dir), "validated");
+    let unvalidated = run(&tiny_config_validated_every(&dir, 0), "unvalidated");
+    assert_eq!(
+        metrics_without_timing(&validated),
+        metrics_without_timing(&unvalidated),
+        "validation changed the training"
+    );
+    assert!(!unvalidated.join("validation.csv").exists());
+    assert!(!learner::validation::best_checkpoint(&unvalidated).exists());
+
+    let table = learner::metrics::MetricsTable::read(&validated.join("validation.csv")).unwrap();
+    assert_eq!(table.rows.len(), 3);
+    let col = |name: &str| table.columns.iter().position(|c| c == name).unwrap();
+    let (success, ret, best, iteration) = (
+        col("success_rate"),
+        col("mean_return"),
+        col("best"),
+        col("iteration"),
+    );
+    let top = table.rows.iter().rfind(|r| r[best] == 1.0).expect("a best row");
+    for r in &table.rows {
+        assert!(
+            (r[success], r[ret]) <= (top[success], top[ret]),
+            "a better row than the best: {r:?}"
+        );
+    }
+    // The best checkpoint is that iteration's weights, and `actor eval` on
+    // the validation scenes gives that row again.
+    let best_path = learner::validation::best_checkpoint(&validated);
+    let kept = model::checkpoint::Checkpoint::load(&best_path).unwrap();
+    let numbered = checkpoint(
+        &validated,
+        &format!("iter-{:05}.safetensors", top[iteration] as usize),
+    );
+    assert_eq!(kept.tensors, numbered.tensors);
+    let out = Command::new(actor_bin())
+        .args(["eval", "--policy", best_path.to_str().unwrap()])
+        .args(["--obstacles", "4", "--episodes", "3", "--seed", "77", "--json"])
+        .output()
+        .unwrap();
+    let eval: serde_json::Value = serde_json::from_str(&ok(&out)).unwrap();
+    let row = &eval["rows"][0];
+    assert_eq!(row["success_rate"].as_f64().unwrap(), top[success]);
+    assert_eq!(row["mean_return"].as_f64().unwrap(), top[ret]);
+    let log = std::fs::read_to_string(validated.join("train.log")).unwrap();
+    assert_eq!(log.matches("validation after iteration").count(), 3, "{log}");
     std::fs::remove_dir_all(dir).unwrap();
 }
 
