@@ -561,9 +561,9 @@ impl Config {
         at_least_one("run.checkpoint_every", self.run.checkpoint_every)?;
 
         let v = &self.validation;
+        at_least_one("validation.episodes", v.episodes)?;
+        check_obstacle_count("validation.obstacles", v.obstacles)?;
         if v.every > 0 {
-            at_least_one("validation.episodes", v.episodes)?;
-            check_obstacle_count("validation.obstacles", v.obstacles)?;
             if self.model.kind == ModelKind::Mlp && v.obstacles != w.obstacles {
                 return invalid(
                     "validation.obstacles",
@@ -728,6 +728,14 @@ mod tests {
         let err = Config::from_toml("[model]\nkind = \"transformer\"\n").unwrap_err();
         assert!(err.to_string().contains("transformer"), "{err}");
         assert_eq!(Config::default().ppo.batch_size(), 81_920);
+        let err = Config::from_toml("[validation]\nobstacles = 40\n").unwrap_err();
+        assert!(err.to_string().contains("validation.obstacles"), "{err}");
+        let err = Config::from_toml("[validation]\nepisodes = 0\n").unwrap_err();
+        assert!(err.to_string().contains("validation.episodes"), "{err}");
+        let mlp_at_5 = "[world]\nobstacles = 5\n[model]\nkind = \"mlp\"\nmlp_obstacles = 5\n";
+        let err = Config::from_toml(mlp_at_5).unwrap_err();
+        assert!(err.to_string().contains("validation.obstacles"), "{err}");
+        assert!(Config::from_toml(&format!("{mlp_at_5}[validation]\nevery = 0\n")).is_ok());
     }
 
     #[test]

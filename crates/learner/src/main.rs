@@ -1,4 +1,4 @@
-//! The `learner` command: train, plot, benchmark.
+//! The `learner` command: train, validate, plot, benchmark.
 
 use std::path::PathBuf;
 
@@ -73,6 +73,26 @@ enum Command {
         /// before the first iteration.
         #[arg(long, default_value_t = 30.0)]
         join_wait: f64,
+    },
+    /// Validates a run afterwards from its numbered checkpoints: writes
+    /// validation.csv and checkpoints/best.safetensors as `[validation]`
+    /// does during training (the run's own settings unless overridden).
+    Validate {
+        /// The run directory.
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// Validate every this many iterations (and the last).
+        #[arg(long)]
+        every: Option<usize>,
+        /// Episodes per validation.
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Obstacles in the validation scenes.
+        #[arg(long)]
+        obstacles: Option<usize>,
+        /// Base seed of the validation scenes.
+        #[arg(long)]
+        scene_seed: Option<u64>,
     },
     /// Draws return and success rate against transitions (mean and spread over runs).
     Plot {
@@ -296,6 +316,57 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     train(&config, &mut source, &opts)
                 }
             }
+        }
+        Command::Validate {
+            run_dir,
+            every,
+            episodes,
+            obstacles,
+            scene_seed,
+        } => {
+            let mut config = Config::load(&run_dir.join("config.toml"))
+                .with_context(|| format!("{} is not a run directory", run_dir.display()))?;
+            let v = &mut config.validation;
+            v.every = every.unwrap_or(v.every);
+            v.episodes = episodes.unwrap_or(v.episodes);
+            v.obstacles = obstacles.unwrap_or(v.obstacles);
+            v.scene_seed = scene_seed.unwrap_or(v.scene_seed);
+            config.validate()?;
+            let v = &config.validation;
+            actor::say!(
+                "learner validate: {} every {} iterations, {} episodes at {} obstacles, scene seed {}",
+                run_dir.display(),
+                v.every,
+                v.episodes,
+                v.obstacles,
+                v.scene_seed
+            );
+            let replayed = learner::validation::validate_checkpoints(&config, &run_dir, |done| {
+                actor::say!(
+                    "iteration {}: success {:.0}%, return {:.1}{}",
+                    done.score.iteration,
+                    100.0 * done.score.success_rate,
+                    done.score.mean_return,
+                    if done.is_best { " (best so far)" } else { "" }
+                );
+            })?;
+            if !replayed.missing.is_empty() {
+                actor::say!(
+                    "no checkpoint for iterations {:?}: not validated",
+                    replayed.missing
+                );
+            }
+            match replayed.best {
+                Some(best) => actor::say!(
+                    "best: iteration {} ({:.0}% success, return {:.1}): {}",
+                    best.iteration,
+                    100.0 * best.success_rate,
+                    best.mean_return,
+                    learner::validation::best_checkpoint(&run_dir).display()
+                ),
+                None => anyhow::bail!("{} has no checkpoint due for validation", run_dir.display()),
+            }
+            Ok(())
         }
         Command::Plot { run_dirs, out } => {
             let out = out.unwrap_or_else(|| run_dirs[0].join("curves.png"));

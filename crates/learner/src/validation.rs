@@ -183,6 +183,84 @@ pub fn best_checkpoint(run_dir: &Path) -> PathBuf {
     run_dir.join("checkpoints").join("best.safetensors")
 }
 
+/// What [`validate_checkpoints`] did.
+#[derive(Debug, Clone)]
+pub struct Replayed {
+    /// Iterations validated, in order.
+    pub validated: Vec<usize>,
+    /// Iterations due whose checkpoint is not in the run directory.
+    pub missing: Vec<usize>,
+    /// The best of them, if any.
+    pub best: Option<Score>,
+}
+
+/// Validates a finished (or stopped) run afterwards, from its numbered
+/// checkpoints: the same rows and the same best checkpoint as validation
+/// during training would have given, for a run trained without it or to
+/// try other validation settings (`config.validation`). Rewrites
+/// `validation.csv` and `checkpoints/best.safetensors`; `on_row` sees each
+/// row as it is measured.
+pub fn validate_checkpoints(
+    config: &Config,
+    run_dir: &Path,
+    mut on_row: impl FnMut(&Validated),
+) -> anyhow::Result<Replayed> {
+    if config.validation.every == 0 {
+        anyhow::bail!("validation.every is 0: nothing to validate");
+    }
+    let checkpoints = run_dir.join("checkpoints");
+    let mut numbered: Vec<(usize, PathBuf)> = std::fs::read_dir(&checkpoints)
+        .with_context(|| format!("cannot read {}", checkpoints.display()))?
+        .filter_map(|e| {
+            let path = e.ok()?.path();
+            let name = path.file_name()?.to_str()?;
+            let n = name
+                .strip_prefix("iter-")?
+                .strip_suffix(".safetensors")?
+                .parse()
+                .ok()?;
+            Some((n, path))
+        })
+        .collect();
+    numbered.sort();
+    let last = numbered.last().map_or(0, |(n, _)| *n);
+    let mut validator = Validator::open(config, run_dir, 0)?.expect("validation is on");
+    let total = config.ppo.iterations;
+    let mut replayed = Replayed {
+        validated: Vec::new(),
+        missing: Vec::new(),
+        best: None,
+    };
+    let model = ActorCritic::new(&config.model)?;
+    let mut at = numbered.iter().peekable();
+    let due: Vec<usize> = (1..=last).filter(|&i| validator.is_due(i, total)).collect();
+    for iteration in due {
+        while at.next_if(|(n, _)| *n < iteration).is_some() {}
+        let Some((_, path)) = at.next_if(|(n, _)| *n == iteration) else {
+            replayed.missing.push(iteration);
+            continue;
+        };
+        let ckpt = model::checkpoint::Checkpoint::load(path)?;
+        ckpt.load_params("", &model.params)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let transitions = ckpt
+            .metadata
+            .get("transitions")
+            .and_then(|t| t.parse().ok())
+            .unwrap_or(0);
+        let done = validator.validate(&model, iteration, transitions)?;
+        if done.is_best {
+            let tmp = checkpoints.join("best.safetensors.tmp");
+            std::fs::copy(path, &tmp)?;
+            std::fs::rename(&tmp, best_checkpoint(run_dir))?;
+        }
+        on_row(&done);
+        replayed.validated.push(iteration);
+        replayed.best = Some(done.best);
+    }
+    Ok(replayed)
+}
+
 fn parse_score(line: &str) -> Option<Score> {
     let cells: Vec<&str> = line.split(',').collect();
     if cells.len() != COLUMNS.len() {

@@ -202,6 +202,30 @@ fn validation_keeps_the_best_checkpoint_and_leaves_training_alone() {
     assert_eq!(row["mean_return"].as_f64().unwrap(), top[ret]);
     let log = std::fs::read_to_string(validated.join("train.log")).unwrap();
     assert_eq!(log.matches("validation after iteration").count(), 3, "{log}");
+
+    // `learner validate` afterwards, on the run trained without validation,
+    // with the same settings: the same rows and the same best checkpoint.
+    let during = std::fs::read_to_string(validated.join("validation.csv")).unwrap();
+    let u = unvalidated.to_str().unwrap();
+    let settings = [
+        "--every",
+        "1",
+        "--episodes",
+        "3",
+        "--obstacles",
+        "4",
+        "--scene-seed",
+        "77",
+    ];
+    ok(&learner(&[&["validate", "--run-dir", u][..], &settings].concat()));
+    let after = std::fs::read_to_string(unvalidated.join("validation.csv")).unwrap();
+    assert_eq!(during, after);
+    let replayed =
+        model::checkpoint::Checkpoint::load(&learner::validation::best_checkpoint(&unvalidated)).unwrap();
+    assert_eq!(replayed.tensors, kept.tensors);
+    let bad = learner(&["validate", "--run-dir", u, "--obstacles", "40"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("validation.obstacles"));
     std::fs::remove_dir_all(dir).unwrap();
 }
 
