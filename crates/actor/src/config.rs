@@ -563,16 +563,14 @@ impl Config {
         let v = &self.validation;
         at_least_one("validation.episodes", v.episodes)?;
         check_obstacle_count("validation.obstacles", v.obstacles)?;
-        if v.every > 0 {
-            if self.model.kind == ModelKind::Mlp && v.obstacles != w.obstacles {
-                return invalid(
-                    "validation.obstacles",
-                    format!(
-                        "must equal world.obstacles ({}) for the MLP baseline, got {}",
-                        w.obstacles, v.obstacles
-                    ),
-                );
-            }
+        if v.every > 0 && self.model.kind == ModelKind::Mlp && v.obstacles != w.obstacles {
+            return invalid(
+                "validation.obstacles",
+                format!(
+                    "must equal world.obstacles ({}) for the MLP baseline, got {}",
+                    w.obstacles, v.obstacles
+                ),
+            );
         }
         Ok(())
     }
