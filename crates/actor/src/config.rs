@@ -80,6 +80,9 @@ pub struct PpoConfig {
     pub kl_stop_factor: f32,
     /// Adam learning rate.
     pub learning_rate: f32,
+    /// Anneal the learning rate linearly to 0 over the iterations (CleanRL's
+    /// `anneal_lr`; not the paper's: SB3's default, a constant rate).
+    pub anneal_lr: bool,
     /// Adam epsilon.
     pub adam_eps: f32,
     /// Discount.
@@ -113,6 +116,7 @@ impl Default for PpoConfig {
             target_kl: 0.005,
             kl_stop_factor: 1.5,
             learning_rate: 3e-4,
+            anneal_lr: false,
             adam_eps: 1e-5,
             gamma: 0.99,
             gae_lambda: 0.97,

@@ -54,6 +54,18 @@ pub struct UpdateTimes {
     pub optimizer_s: f64,
 }
 
+/// The learning rate of the update that follows `completed` iterations:
+/// `learning_rate` throughout (SB3's default, the paper's), or with
+/// `anneal_lr` falling linearly from it to `learning_rate / iterations` at
+/// the last update, as CleanRL anneals it.
+pub fn learning_rate(cfg: &PpoConfig, completed: usize) -> f32 {
+    if !cfg.anneal_lr {
+        return cfg.learning_rate;
+    }
+    let frac = 1.0 - completed as f64 / cfg.iterations as f64;
+    (frac.max(0.0) * cfg.learning_rate as f64) as f32
+}
+
 /// Runs the epochs of one PPO update on `buffer`; updates `model` in place.
 pub fn update(
     model: &ActorCritic,
@@ -148,4 +160,24 @@ fn lap(since: Instant, total: &mut f64) -> Instant {
     let now = Instant::now();
     *total += (now - since).as_secs_f64();
     now
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_learning_rate_is_constant_unless_annealed_to_its_last_share() {
+        let mut cfg = PpoConfig {
+            iterations: 4,
+            ..PpoConfig::default()
+        };
+        assert!((0..4).all(|k| learning_rate(&cfg, k) == 3e-4));
+        cfg.anneal_lr = true;
+        let lr: Vec<f32> = (0..4).map(|k| learning_rate(&cfg, k)).collect();
+        let want = [3e-4, 2.25e-4, 1.5e-4, 0.75e-4];
+        for (got, want) in lr.iter().zip(want) {
+            assert!((got - want).abs() < 1e-10, "{lr:?}");
+        }
+    }
 }

@@ -211,6 +211,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         let collected = source.collect(&run.model, run.state.iteration as u64, &mut buffer)?;
         let update_start = Instant::now();
         let (adv, returns) = buffer.advantages_and_returns(config.ppo.gamma, config.ppo.gae_lambda);
+        run.adam.lr = ppo::learning_rate(&config.ppo, run.state.iteration);
         let stats = ppo::update(
             &run.model,
             &mut run.adam,
