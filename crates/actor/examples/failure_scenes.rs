@@ -1,11 +1,11 @@
 //! Where a checkpoint's deterministic failures come from: each evaluation
 //! episode's end, beside how close the scene puts an obstacle to the target.
 //!
-//! Why: within `reward.obstacle_range` (0.6 m) of an obstacle, approaching
-//! it costs `|c_do| = 40` per metre while approaching the target earns
-//! `c_d = 20`; with an obstacle that close to the target, the last stretch
-//! loses reward until the +50 of reaching comes within the discounted
-//! horizon (0.99 a step at 240 Hz: about 0.4 s).
+//! Two suspects, measured: an obstacle within `reward.obstacle_range`
+//! (0.6 m) of the target, where approaching the target can cost more than
+//! it earns (`|c_do| = 40` against `c_d = 20` a metre); and, for the
+//! timeouts, loops: approach undone by moving away again, which the paper's
+//! `kappa = 0` pays `c_d` a metre for.
 //!
 //! `cargo run --release -p actor --example failure_scenes -- CHECKPOINT [OBSTACLES] [EPISODES] [SEED]`
 
@@ -105,11 +105,12 @@ fn main() -> anyhow::Result<()> {
         };
         let standing = config.reward.time_penalty * config.world.max_steps as f32;
         println!(
-            "timeouts: median return {:.1} (standing still the whole episode: {standing:.1}), median distance to the target at the end {:.2} m, median net progress towards it {:.2} m, median approach undone by moving away {:.2} m (kappa = 0 pays c_d = 20 a metre of it); {} of {} with a return above standing still",
+            "timeouts: median return {:.1} (standing still the whole episode: {standing:.1}), median distance to the target at the end {:.2} m, median net progress towards it {:.2} m, median approach undone by moving away {:.2} m (paid c_d (1 - kappa) = {:.0} a metre); {} of {} with a return above standing still",
             median(timeouts.iter().map(|t| t.0).collect()),
             median(timeouts.iter().map(|t| t.1).collect()),
             median(timeouts.iter().map(|t| t.2).collect()),
             median(timeouts.iter().map(|t| t.3).collect()),
+            config.reward.target_coef * (1.0 - config.reward.avoiding_coef),
             timeouts.iter().filter(|t| t.0 > standing).count(),
             timeouts.len()
         );
