@@ -12,7 +12,7 @@
 //!
 //! `cargo run --release -p actor --example action_stats -- CHECKPOINT [OBSTACLES] [EPISODES] [SEED]`
 
-use std::path::PathBuf;
+mod common;
 
 use actor::eval::{episode_seed, run_episode};
 use actor::fam::Fam;
@@ -20,6 +20,7 @@ use actor::network_policy::NetworkPolicy;
 use actor::observation::GraphObservation;
 use actor::policy::Policy;
 use actor::world::{EndCause, World};
+use common::Diagnosis;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 
@@ -94,16 +95,16 @@ impl Policy for Acting {
 }
 
 fn main() -> anyhow::Result<()> {
-    let mut args = std::env::args().skip(1);
-    let path = PathBuf::from(args.next().expect("a checkpoint path"));
-    let obstacles: usize = args.next().map_or(Ok(7), |s| s.parse())?;
-    let episodes: usize = args.next().map_or(Ok(100), |s| s.parse())?;
-    let seed: u64 = args.next().map_or(Ok(0), |s| s.parse())?;
-    let (policy, mut config) = NetworkPolicy::load(&path)?;
+    let Diagnosis {
+        path,
+        policy,
+        config,
+        obstacles,
+        episodes,
+        seed,
+    } = Diagnosis::from_args()?;
     let log_std = policy.model().log_std_values()?;
     let std = [log_std[0].exp(), log_std[1].exp()];
-    config.world.obstacles = obstacles;
-    config.world.mixed_obstacles = Vec::new();
     let fam = Fam::new(&config.fam);
     println!(
         "{}: std {:.3} {:.3}, {obstacles} obstacles, {episodes} episodes, seed {seed}",

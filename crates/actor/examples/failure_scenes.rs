@@ -9,22 +9,22 @@
 //!
 //! `cargo run --release -p actor --example failure_scenes -- CHECKPOINT [OBSTACLES] [EPISODES] [SEED]`
 
-use std::path::PathBuf;
+mod common;
 
 use actor::eval::{episode_seed, run_episode};
 use actor::fam::Fam;
-use actor::network_policy::NetworkPolicy;
 use actor::world::{EndCause, World};
+use common::Diagnosis;
 
 fn main() -> anyhow::Result<()> {
-    let mut args = std::env::args().skip(1);
-    let path = PathBuf::from(args.next().expect("a checkpoint path"));
-    let obstacles: usize = args.next().map_or(Ok(7), |s| s.parse())?;
-    let episodes: usize = args.next().map_or(Ok(100), |s| s.parse())?;
-    let seed: u64 = args.next().map_or(Ok(0), |s| s.parse())?;
-    let (mut policy, mut config) = NetworkPolicy::load(&path)?;
-    config.world.obstacles = obstacles;
-    config.world.mixed_obstacles = Vec::new();
+    let Diagnosis {
+        path,
+        mut policy,
+        config,
+        obstacles,
+        episodes,
+        seed,
+    } = Diagnosis::from_args()?;
     let range = config.reward.obstacle_range;
     let fam = Fam::new(&config.fam);
     let mut world = World::new(&config.world, &config.reward)?;

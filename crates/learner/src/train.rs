@@ -143,6 +143,14 @@ pub fn latest_checkpoint(run_dir: &Path) -> PathBuf {
     run_dir.join("checkpoints").join("latest.safetensors")
 }
 
+/// The checkpoint a run directory keeps after iteration `iteration` (every
+/// `run.checkpoint_every` iterations, and the last).
+pub fn numbered_checkpoint(run_dir: &Path, iteration: usize) -> PathBuf {
+    run_dir
+        .join("checkpoints")
+        .join(format!("iter-{iteration:05}.safetensors"))
+}
+
 /// Trains `config` with transitions from `source`, in `opts.run_dir`.
 pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptions) -> anyhow::Result<()> {
     let dir = &opts.run_dir;
@@ -309,9 +317,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
             }
         }
         if iteration % config.run.checkpoint_every == 0 || iteration == last {
-            let numbered = dir
-                .join("checkpoints")
-                .join(format!("iter-{iteration:05}.safetensors"));
+            let numbered = numbered_checkpoint(dir, iteration);
             run.save(&numbered, source)?;
             std::fs::copy(&numbered, dir.join("checkpoints").join("latest.safetensors.tmp"))?;
             std::fs::rename(

@@ -24,7 +24,10 @@ use actor::config::{Config, ValidationConfig};
 use actor::eval::{evaluate, EvalRow};
 use actor::network_policy::NetworkPolicy;
 use anyhow::Context;
+use model::checkpoint::Checkpoint;
 use model::ActorCritic;
+
+use crate::train::{latest_checkpoint, numbered_checkpoint};
 
 /// The columns of `validation.csv`.
 pub const COLUMNS: [&str; 10] = [
@@ -115,9 +118,10 @@ impl Validator {
         }))
     }
 
-    /// Whether iteration `iteration` (1-based, of `last`) is one to validate after.
-    pub fn is_due(&self, iteration: usize, last: usize) -> bool {
-        iteration.is_multiple_of(self.config.validation.every) || iteration == last
+    /// Whether iteration `iteration` (1-based, of the run's `total`) is one
+    /// to validate after.
+    pub fn is_due(&self, iteration: usize, total: usize) -> bool {
+        iteration.is_multiple_of(self.config.validation.every) || iteration == total
     }
 
     /// The settings it runs with.
@@ -186,20 +190,18 @@ pub fn best_checkpoint(run_dir: &Path) -> PathBuf {
 /// What [`validate_checkpoints`] did.
 #[derive(Debug, Clone)]
 pub struct Replayed {
-    /// Iterations validated, in order.
-    pub validated: Vec<usize>,
     /// Iterations due whose checkpoint is not in the run directory.
     pub missing: Vec<usize>,
-    /// The best of them, if any.
+    /// The best of the validations, if any.
     pub best: Option<Score>,
 }
 
 /// Validates a finished (or stopped) run afterwards, from its numbered
-/// checkpoints: the same rows and the same best checkpoint as validation
-/// during training would have given, for a run trained without it or to
-/// try other validation settings (`config.validation`). Rewrites
-/// `validation.csv` and `checkpoints/best.safetensors`; `on_row` sees each
-/// row as it is measured.
+/// checkpoints up to its latest one: the same rows and the same best
+/// checkpoint as validation during training would have given, for a run
+/// trained without it or to try other validation settings
+/// (`config.validation`). Rewrites `validation.csv` and
+/// `checkpoints/best.safetensors`; `on_row` sees each row as it is measured.
 pub fn validate_checkpoints(
     config: &Config,
     run_dir: &Path,
@@ -208,39 +210,29 @@ pub fn validate_checkpoints(
     if config.validation.every == 0 {
         anyhow::bail!("validation.every is 0: nothing to validate");
     }
-    let checkpoints = run_dir.join("checkpoints");
-    let mut numbered: Vec<(usize, PathBuf)> = std::fs::read_dir(&checkpoints)
-        .with_context(|| format!("cannot read {}", checkpoints.display()))?
-        .filter_map(|e| {
-            let path = e.ok()?.path();
-            let name = path.file_name()?.to_str()?;
-            let n = name
-                .strip_prefix("iter-")?
-                .strip_suffix(".safetensors")?
-                .parse()
-                .ok()?;
-            Some((n, path))
-        })
-        .collect();
-    numbered.sort();
-    let last = numbered.last().map_or(0, |(n, _)| *n);
+    let latest = latest_checkpoint(run_dir);
+    let last: usize = Checkpoint::load(&latest)?
+        .metadata
+        .get("iteration")
+        .and_then(|i| i.parse().ok())
+        .with_context(|| format!("{} names no iteration", latest.display()))?;
     let mut validator = Validator::open(config, run_dir, 0)?.expect("validation is on");
     let total = config.ppo.iterations;
     let mut replayed = Replayed {
-        validated: Vec::new(),
         missing: Vec::new(),
         best: None,
     };
     let model = ActorCritic::new(&config.model)?;
-    let mut at = numbered.iter().peekable();
-    let due: Vec<usize> = (1..=last).filter(|&i| validator.is_due(i, total)).collect();
-    for iteration in due {
-        while at.next_if(|(n, _)| *n < iteration).is_some() {}
-        let Some((_, path)) = at.next_if(|(n, _)| *n == iteration) else {
+    for iteration in 1..=last {
+        if !validator.is_due(iteration, total) {
+            continue;
+        }
+        let path = numbered_checkpoint(run_dir, iteration);
+        if !path.exists() {
             replayed.missing.push(iteration);
             continue;
-        };
-        let ckpt = model::checkpoint::Checkpoint::load(path)?;
+        }
+        let ckpt = Checkpoint::load(&path)?;
         ckpt.load_params("", &model.params)
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         let transitions = ckpt
@@ -250,12 +242,11 @@ pub fn validate_checkpoints(
             .unwrap_or(0);
         let done = validator.validate(&model, iteration, transitions)?;
         if done.is_best {
-            let tmp = checkpoints.join("best.safetensors.tmp");
-            std::fs::copy(path, &tmp)?;
+            let tmp = run_dir.join("checkpoints").join("best.safetensors.tmp");
+            std::fs::copy(&path, &tmp)?;
             std::fs::rename(&tmp, best_checkpoint(run_dir))?;
         }
         on_row(&done);
-        replayed.validated.push(iteration);
         replayed.best = Some(done.best);
     }
     Ok(replayed)
