@@ -282,6 +282,9 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         }
 
         let iteration = run.state.iteration;
+        // This iteration's checkpoint once serialised (as the new best), so
+        // that the numbered one below is a copy of it, not a second encoding.
+        let mut saved_best = false;
         // Before the checkpoint: a checkpoint after iteration k implies that
         // its validation is in validation.csv (a resume redoes both otherwise).
         if let Some(v) = validator.as_mut().filter(|v| v.is_due(iteration, total)) {
@@ -291,6 +294,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
                 let tmp = dir.join("checkpoints").join("best.safetensors.tmp");
                 run.save(&tmp, source)?;
                 std::fs::rename(&tmp, best_checkpoint(dir))?;
+                saved_best = true;
             }
             let note = format!(
                 "validation after iteration {iteration}: success {:.0}%, return {:.1} at {} obstacles, {} episodes{} ({:.1} s)",
@@ -318,7 +322,11 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         }
         if iteration % config.run.checkpoint_every == 0 || iteration == last {
             let numbered = numbered_checkpoint(dir, iteration);
-            run.save(&numbered, source)?;
+            if saved_best {
+                std::fs::copy(best_checkpoint(dir), &numbered)?;
+            } else {
+                run.save(&numbered, source)?;
+            }
             std::fs::copy(&numbered, dir.join("checkpoints").join("latest.safetensors.tmp"))?;
             std::fs::rename(
                 dir.join("checkpoints").join("latest.safetensors.tmp"),
