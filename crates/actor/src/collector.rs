@@ -4,7 +4,8 @@
 //!
 //! Each step: one batched forward pass over the group's current graphs,
 //! then, environment by environment, a Gaussian sample (noise from the
-//! group's RNG, in environment order), the world step, and on a time-limit
+//! group's RNG, in environment order; drawn afresh every step unless
+//! `ppo.noise_repeat` holds it), the world step, and on a time-limit
 //! truncation the value of the final observation.
 
 use anyhow::Context;
@@ -65,6 +66,28 @@ struct Env {
     obs: GraphObservation,
     global_index: usize,
     episodes: u64,
+    noise: HeldNoise,
+}
+
+/// The standard-normal noise of an environment's actions and the steps it
+/// has been used for (`ppo.noise_repeat`: drawn again once that many).
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+struct HeldNoise {
+    noise: [f32; 2],
+    used: u32,
+}
+
+impl HeldNoise {
+    /// The noise of the next step: a fresh draw from `rng` when the last
+    /// one has been held `repeat` steps (or none is held yet).
+    fn next(&mut self, repeat: u32, rng: &mut Pcg64Mcg) -> [f32; 2] {
+        if self.used == 0 || self.used >= repeat {
+            self.noise = [StandardNormal.sample(&mut *rng), StandardNormal.sample(&mut *rng)];
+            self.used = 0;
+        }
+        self.used += 1;
+        self.noise
+    }
 }
 
 /// The saved state of a [`Collector`]: worlds mid-episode and the RNG.
@@ -72,6 +95,7 @@ struct Env {
 struct CollectorState {
     worlds: Vec<WorldState>,
     episodes: Vec<u64>,
+    noise: Vec<HeldNoise>,
     rng: Pcg64Mcg,
 }
 
@@ -81,6 +105,7 @@ pub struct Collector {
     world_cfg: crate::config::WorldConfig,
     fam: Fam,
     rng: Pcg64Mcg,
+    noise_repeat: u32,
     seed: u64,
     nodes: Vec<f32>,
     attention: Vec<f32>,
@@ -116,6 +141,7 @@ impl Collector {
                 obs,
                 global_index: e,
                 episodes: 0,
+                noise: HeldNoise::default(),
             });
         }
         Ok(Self {
@@ -123,6 +149,7 @@ impl Collector {
             world_cfg: config.world.clone(),
             fam,
             rng: Pcg64Mcg::seed_from_u64(crate::seed::derive(seed, &[0xA0, stream])),
+            noise_repeat: u32::try_from(config.ppo.noise_repeat).context("ppo.noise_repeat is too large")?,
             seed,
             nodes: Vec::new(),
             attention: Vec::new(),
@@ -190,10 +217,7 @@ impl Collector {
         let log_std = [log_std[0], log_std[1]];
         let (means, values) = self.act_all(policy)?;
         for (e, env) in self.envs.iter_mut().enumerate() {
-            let noise = [
-                StandardNormal.sample(&mut self.rng),
-                StandardNormal.sample(&mut self.rng),
-            ];
+            let noise = env.noise.next(self.noise_repeat, &mut self.rng);
             let (action, log_prob) = gaussian_sample(means[e], log_std, noise);
             let before = env.obs.clone();
             let step = env.world.step(action);
@@ -228,6 +252,7 @@ impl Collector {
                 let seed = env_episode_seed(self.seed, env.global_index, env.episodes);
                 start_episode(&mut env.world, &self.world_cfg, seed)?;
                 env.obs.observe(&env.world, &self.fam);
+                env.noise = HeldNoise::default();
             }
         }
         Ok(())
@@ -244,6 +269,7 @@ impl Collector {
         let state = CollectorState {
             worlds: self.envs.iter().map(|e| e.world.state()).collect(),
             episodes: self.envs.iter().map(|e| e.episodes).collect(),
+            noise: self.envs.iter().map(|e| e.noise).collect(),
             rng: self.rng.clone(),
         };
         Ok(postcard::to_stdvec(&state)?)
@@ -259,9 +285,16 @@ impl Collector {
             state.worlds.len(),
             self.envs.len()
         );
-        for ((env, world), episodes) in self.envs.iter_mut().zip(&state.worlds).zip(&state.episodes) {
+        for (((env, world), episodes), noise) in self
+            .envs
+            .iter_mut()
+            .zip(&state.worlds)
+            .zip(&state.episodes)
+            .zip(&state.noise)
+        {
             env.world.restore(world)?;
             env.episodes = *episodes;
+            env.noise = *noise;
             env.obs.observe(&env.world, &self.fam);
         }
         self.rng = state.rng;
@@ -305,5 +338,50 @@ mod tests {
             }
         }
         assert_eq!(env_share(4, 2, 1), 2..4);
+    }
+
+    /// Log-probs of one environment's steps, in order.
+    struct LogProbs(Vec<f32>);
+
+    impl TransitionSink for LogProbs {
+        fn record(&mut self, _env: usize, _obs: &GraphObservation, step: &StepRecord) -> anyhow::Result<()> {
+            self.0.push(step.log_prob);
+            Ok(())
+        }
+    }
+
+    /// The log-probs of `steps` steps of one environment whose episodes last 4 steps.
+    fn log_probs(noise_repeat: usize, steps: usize) -> Vec<f32> {
+        let mut config = Config::default();
+        config.world.max_steps = 4;
+        config.ppo.noise_repeat = noise_repeat;
+        config.validate().unwrap();
+        let policy = ActorCritic::new(&config.model).unwrap();
+        let mut collector = Collector::new(&config, 0..1, 0).unwrap();
+        let mut sink = LogProbs(Vec::new());
+        for _ in 0..steps {
+            collector.step(&policy, &mut sink).unwrap();
+        }
+        sink.0
+    }
+
+    #[test]
+    fn held_noise_repeats_within_its_steps_and_is_drawn_afresh_in_a_new_episode() {
+        // The log-prob of a state-independent Gaussian depends on the noise
+        // alone: equal log-probs are one noise draw held.
+        let fresh = log_probs(1, 8);
+        for k in 1..8 {
+            assert_ne!(fresh[k], fresh[k - 1], "step {k} drew afresh");
+        }
+        let held = log_probs(3, 8);
+        assert_eq!(held[0], fresh[0], "the first draw is the same");
+        assert_eq!(held[1], held[0]);
+        assert_eq!(held[2], held[0]);
+        assert_ne!(held[3], held[2], "drawn again after 3 steps");
+        // Steps 0-3 are the first episode (truncated after 4 steps).
+        assert_ne!(held[4], held[3], "a new episode draws afresh");
+        assert_eq!(held[5], held[4]);
+        assert_eq!(held[6], held[4]);
+        assert_ne!(held[7], held[6]);
     }
 }

@@ -100,6 +100,12 @@ pub struct PpoConfig {
     /// loss, which keeps the Gaussian's mean inside the action bounds where
     /// the deterministic policy (the mean, clipped) acts like the trained one.
     pub bound_coef: f32,
+    /// Steps one Gaussian noise draw is held for in the rollout (not the
+    /// paper's: 1, a fresh draw every step). At 240 Hz independent noise
+    /// averages out within a few steps; held noise moves the trajectory, as
+    /// SB3's gSDE with `sde_sample_freq` does. Each step's log-prob is still
+    /// that of its own Gaussian, and a new episode draws afresh.
+    pub noise_repeat: usize,
     /// Global gradient-norm clip.
     pub max_grad_norm: f32,
     /// Iterations of collect-then-update.
@@ -124,6 +130,7 @@ impl Default for PpoConfig {
             vf_coef: 0.5,
             ent_coef: 0.0,
             bound_coef: 0.0,
+            noise_repeat: 1,
             max_grad_norm: 0.5,
             iterations: 300,
         }
@@ -561,6 +568,7 @@ impl Config {
         non_negative("ppo.vf_coef", p.vf_coef)?;
         non_negative("ppo.ent_coef", p.ent_coef)?;
         non_negative("ppo.bound_coef", p.bound_coef)?;
+        at_least_one("ppo.noise_repeat", p.noise_repeat)?;
         positive("ppo.max_grad_norm", p.max_grad_norm)?;
         at_least_one("run.checkpoint_every", self.run.checkpoint_every)?;
 

@@ -40,7 +40,9 @@ fn repo_file(rel: &str) -> String {
         .into_owned()
 }
 
-/// A config of a few tiny iterations, validated after each.
+/// A config of a few tiny iterations, validated after each. Its rollout
+/// noise is held for 7 steps, so that a hold straddles every iteration's end
+/// and a resume has to restore it.
 fn tiny_config(dir: &Path) -> String {
     tiny_config_validated_every(dir, 1)
 }
@@ -51,7 +53,7 @@ fn tiny_config_validated_every(dir: &Path, every: usize) -> String {
         &path,
         format!(
             "[world]\nobstacles = 4\n[ppo]\nn_envs = 3\nn_steps = 128\nminibatch_size = 96\nepochs = 3\n\
-             target_kl = 0.05\niterations = 3\n[run]\nseed = 5\ncheckpoint_every = 1\n\
+             target_kl = 0.05\niterations = 3\nnoise_repeat = 7\n[run]\nseed = 5\ncheckpoint_every = 1\n\
              [validation]\nevery = {every}\nepisodes = 3\nobstacles = 4\nscene_seed = 77\n"
         ),
     )
