@@ -667,6 +667,23 @@ mod tests {
     }
 
     #[test]
+    fn every_committed_config_loads_and_only_paper_toml_is_the_default() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let mut names = Vec::new();
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let loaded = Config::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                let name = path.file_name().unwrap().to_string_lossy().into_owned();
+                // A recipe of its own is not the paper's config by accident.
+                assert_eq!(loaded == Config::default(), name == "paper.toml", "{name}");
+                names.push(name);
+            }
+        }
+        assert!(names.len() >= 3, "configs/ holds {names:?}");
+    }
+
+    #[test]
     fn defaults_are_the_spec() {
         let c = Config::default();
         assert!((c.world.dt() - 1.0 / 240.0).abs() < 1e-9);
