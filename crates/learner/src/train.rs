@@ -143,6 +143,21 @@ pub fn latest_checkpoint(run_dir: &Path) -> PathBuf {
     run_dir.join("checkpoints").join("latest.safetensors")
 }
 
+/// Where `path` is written before it is renamed into place, so that a
+/// reader (or a resume after a crash) never sees half a file.
+fn staging(path: &Path) -> PathBuf {
+    let mut name = path.as_os_str().to_owned();
+    name.push(".tmp");
+    PathBuf::from(name)
+}
+
+/// Replaces `to` with a copy of `from`, atomically.
+pub(crate) fn copy_into_place(from: &Path, to: &Path) -> std::io::Result<()> {
+    let tmp = staging(to);
+    std::fs::copy(from, &tmp)?;
+    std::fs::rename(&tmp, to)
+}
+
 /// The checkpoint a run directory keeps after iteration `iteration` (every
 /// `run.checkpoint_every` iterations, and the last).
 pub fn numbered_checkpoint(run_dir: &Path, iteration: usize) -> PathBuf {
@@ -291,9 +306,9 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
             let started = Instant::now();
             let done = v.validate(&run.model, iteration, run.state.transitions)?;
             if done.is_best {
-                let tmp = dir.join("checkpoints").join("best.safetensors.tmp");
-                run.save(&tmp, source)?;
-                std::fs::rename(&tmp, best_checkpoint(dir))?;
+                let best = best_checkpoint(dir);
+                run.save(&staging(&best), source)?;
+                std::fs::rename(staging(&best), &best)?;
                 saved_best = true;
             }
             let note = format!(
@@ -327,11 +342,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
             } else {
                 run.save(&numbered, source)?;
             }
-            std::fs::copy(&numbered, dir.join("checkpoints").join("latest.safetensors.tmp"))?;
-            std::fs::rename(
-                dir.join("checkpoints").join("latest.safetensors.tmp"),
-                latest_checkpoint(dir),
-            )?;
+            copy_into_place(&numbered, &latest_checkpoint(dir))?;
         }
     }
     bar.finish();

@@ -27,7 +27,7 @@ use anyhow::Context;
 use model::checkpoint::Checkpoint;
 use model::ActorCritic;
 
-use crate::train::{latest_checkpoint, numbered_checkpoint};
+use crate::train::{copy_into_place, latest_checkpoint, numbered_checkpoint};
 
 /// The columns of `validation.csv`.
 pub const COLUMNS: [&str; 10] = [
@@ -242,9 +242,7 @@ pub fn validate_checkpoints(
             .unwrap_or(0);
         let done = validator.validate(&model, iteration, transitions)?;
         if done.is_best {
-            let tmp = run_dir.join("checkpoints").join("best.safetensors.tmp");
-            std::fs::copy(&path, &tmp)?;
-            std::fs::rename(&tmp, best_checkpoint(run_dir))?;
+            copy_into_place(&path, &best_checkpoint(run_dir))?;
         }
         on_row(&done);
         replayed.best = Some(done.best);
