@@ -93,6 +93,9 @@ enum Command {
         /// Base seed of the validation scenes.
         #[arg(long)]
         scene_seed: Option<u64>,
+        /// The first iteration to validate (earlier checkpoints are skipped).
+        #[arg(long, default_value_t = 1)]
+        from: usize,
     },
     /// Draws return and success rate against transitions (mean and spread over runs).
     Plot {
@@ -323,6 +326,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             episodes,
             obstacles,
             scene_seed,
+            from,
         } => {
             let mut config = Config::load(&run_dir.join("config.toml"))
                 .with_context(|| format!("{} is not a run directory", run_dir.display()))?;
@@ -334,14 +338,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             config.validate()?;
             let v = &config.validation;
             actor::say!(
-                "learner validate: {} every {} iterations, {} episodes at {} obstacles, scene seed {}",
+                "learner validate: {} every {} iterations from {from}, {} episodes at {} obstacles, scene seed {}",
                 run_dir.display(),
                 v.every,
                 v.episodes,
                 v.obstacles,
                 v.scene_seed
             );
-            let replayed = learner::validation::validate_checkpoints(&config, &run_dir, |done| {
+            let replayed = learner::validation::validate_checkpoints(&config, &run_dir, from, |done| {
                 actor::say!(
                     "iteration {}: success {:.0}%, return {:.1}{}",
                     done.score.iteration,

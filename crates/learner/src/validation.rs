@@ -197,18 +197,23 @@ pub struct Replayed {
 }
 
 /// Validates a finished (or stopped) run afterwards, from its numbered
-/// checkpoints up to its latest one: the same rows and the same best
-/// checkpoint as validation during training would have given, for a run
-/// trained without it or to try other validation settings
-/// (`config.validation`). Rewrites `validation.csv` and
+/// checkpoints of iteration `first` on (1: all) up to its latest one: the
+/// same rows and the same best checkpoint as validation during training
+/// would have given, for a run trained without it or to try other
+/// validation settings (`config.validation`), such as every iteration of a
+/// run's late part. Rewrites `validation.csv` and
 /// `checkpoints/best.safetensors`; `on_row` sees each row as it is measured.
 pub fn validate_checkpoints(
     config: &Config,
     run_dir: &Path,
+    first: usize,
     mut on_row: impl FnMut(&Validated),
 ) -> anyhow::Result<Replayed> {
     if config.validation.every == 0 {
         anyhow::bail!("validation.every is 0: nothing to validate");
+    }
+    if first == 0 {
+        anyhow::bail!("the first iteration to validate is 1 or later (iterations count from 1)");
     }
     let latest = latest_checkpoint(run_dir);
     let last: usize = Checkpoint::load(&latest)?
@@ -223,7 +228,7 @@ pub fn validate_checkpoints(
         best: None,
     };
     let model = ActorCritic::new(&config.model)?;
-    for iteration in 1..=last {
+    for iteration in first..=last {
         if !validator.is_due(iteration, total) {
             continue;
         }

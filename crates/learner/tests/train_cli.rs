@@ -225,6 +225,27 @@ fn validation_keeps_the_best_checkpoint_and_leaves_training_alone() {
     let replayed =
         model::checkpoint::Checkpoint::load(&learner::validation::best_checkpoint(&unvalidated)).unwrap();
     assert_eq!(replayed.tensors, kept.tensors);
+    // `--from 2`: the same rows for iterations 2 on (the best column is
+    // the best of these alone), none before.
+    ok(&learner(
+        &[&["validate", "--run-dir", u, "--from", "2"][..], &settings].concat(),
+    ));
+    let late = std::fs::read_to_string(unvalidated.join("validation.csv")).unwrap();
+    let without_best = |line: &str| line.rsplit_once(',').unwrap().0.to_string();
+    let rows_from_2: Vec<String> = during
+        .lines()
+        .skip(1)
+        .filter(|l| l.split(',').next().unwrap().parse::<usize>().unwrap() >= 2)
+        .map(without_best)
+        .collect();
+    assert_eq!(rows_from_2.len(), 2, "{during}");
+    assert_eq!(
+        late.lines().skip(1).map(without_best).collect::<Vec<_>>(),
+        rows_from_2
+    );
+    let zero = learner(&[&["validate", "--run-dir", u, "--from", "0"][..], &settings].concat());
+    assert!(!zero.status.success());
+    assert!(String::from_utf8_lossy(&zero.stderr).contains("iteration"));
     let bad = learner(&["validate", "--run-dir", u, "--obstacles", "40"]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("validation.obstacles"));
