@@ -212,15 +212,19 @@ pub fn validate_checkpoints(
     if config.validation.every == 0 {
         anyhow::bail!("validation.every is 0: nothing to validate");
     }
-    if first == 0 {
-        anyhow::bail!("the first iteration to validate is 1 or later (iterations count from 1)");
-    }
     let latest = latest_checkpoint(run_dir);
     let last: usize = Checkpoint::load(&latest)?
         .metadata
         .get("iteration")
         .and_then(|i| i.parse().ok())
         .with_context(|| format!("{} names no iteration", latest.display()))?;
+    // Checked before `Validator::open` rewrites validation.csv: a range
+    // with no checkpoint in it would leave the run an empty file.
+    if !(1..=last).contains(&first) {
+        anyhow::bail!(
+            "the first iteration to validate is {first}: this run's checkpoints are iterations 1 to {last}"
+        );
+    }
     let mut validator = Validator::open(config, run_dir, 0)?.expect("validation is on");
     let total = config.ppo.iterations;
     let mut replayed = Replayed {

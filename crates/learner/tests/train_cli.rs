@@ -246,6 +246,14 @@ fn validation_keeps_the_best_checkpoint_and_leaves_training_alone() {
     let zero = learner(&[&["validate", "--run-dir", u, "--from", "0"][..], &settings].concat());
     assert!(!zero.status.success());
     assert!(String::from_utf8_lossy(&zero.stderr).contains("iteration"));
+    // Past the last checkpoint: refused, and validation.csv left as it was.
+    let beyond = learner(&[&["validate", "--run-dir", u, "--from", "4"][..], &settings].concat());
+    assert!(!beyond.status.success());
+    assert!(String::from_utf8_lossy(&beyond.stderr).contains("iterations 1 to 3"));
+    assert_eq!(
+        std::fs::read_to_string(unvalidated.join("validation.csv")).unwrap(),
+        late
+    );
     let bad = learner(&["validate", "--run-dir", u, "--obstacles", "40"]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("validation.obstacles"));
