@@ -396,16 +396,21 @@ fn ppo_learns_on_the_smoke_config() {
     let table = learner::metrics::MetricsTable::read(&run.join("metrics.csv")).unwrap();
     let ret = table.column("mean_return").unwrap();
     let success = table.column("success_rate").unwrap();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     // The untrained policy: the first iterations' episodes (the rows before
-    // any episode ended are NaN).
+    // any episode ended are NaN). The trained one: the last 10 rows, as one
+    // row's window of 100 episodes swings by several points.
     let early: Vec<f64> = ret.iter().copied().filter(|v| v.is_finite()).take(15).collect();
-    let random = early.iter().sum::<f64>() / early.len() as f64;
-    let last = *ret.last().unwrap();
+    let random = mean(&early);
+    let last = mean(&ret[ret.len() - 10..]);
     assert!(
         last > random + 15.0,
         "return {last:.2} is not clearly above the untrained {random:.2}"
     );
-    assert!(*success.last().unwrap() > 0.1, "success {:?}", success.last());
+    // The untrained policy seldom reaches the target unharmed; over seeds
+    // 1-10 of this config the last 10 rows' success was 7.5-20%.
+    let last_success = mean(&success[success.len() - 10..]);
+    assert!(last_success > 0.05, "success {last_success:.3}");
     std::fs::remove_dir_all(dir).unwrap();
 }
 
