@@ -72,7 +72,7 @@ impl Dense {
 
     /// `x W^T + b` for `x` of shape `[rows, in]`.
     pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
-        self.matmul(x)?.broadcast_add(&self.b)
+        crate::ops::add_bias(&self.matmul(x)?, &self.b)
     }
 }
 

@@ -137,26 +137,12 @@ fn matvec_acc(acc: &mut [L], w: &[f32], x: &[L], inp: usize, scale: Option<&L>) 
     }
 }
 
-/// `dx[i] += sum_j w[j * inp + i] * dy[j]` and `dw[j * inp + i] += dy[j] * x[i]`.
-#[inline(always)]
-fn matvec_back(dy: &[L], w: &[f32], x: &[L], inp: usize, dx: &mut [L], dw: &mut [L]) {
-    for (j, g) in dy.iter().enumerate() {
-        let dwr = &mut dw[j * inp..(j + 1) * inp];
-        for (d, xi) in dwr.iter_mut().zip(x) {
-            fma_lanes(d, g, xi);
-        }
-    }
-    for (j, g) in dy.iter().enumerate() {
-        let row = &w[j * inp..(j + 1) * inp];
-        for (d, &wi) in dx.iter_mut().zip(row) {
-            fma_scalar(d, wi, g);
-        }
-    }
-}
-
-/// Back through `y = W x + s b` for the layer weight at `w` (its bias right
-/// after it): accumulates the weight's and the bias's gradients into `dp`
-/// and the input's into `dx`.
+/// Back through `y_u = W x_u + s_u b` for `rows` rows side by side (`dy` is
+/// `[rows * out]`, `x` `[rows * inp]`, the bias right after the weight at
+/// `w`): the weight's gradient `sum_u dy_u x_u^T` and the bias's
+/// `sum_u s_u dy_u` go into `dp`, each summed over the rows in a register and
+/// written once; the inputs' `W^T dy_u` go into `dx` where one is wanted
+/// (none for the first layer, whose input is data).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn linear_back(
@@ -166,15 +152,50 @@ fn linear_back(
     inp: usize,
     dy: &[L],
     x: &[L],
-    dx: &mut [L],
-    s: Option<&L>,
+    s: Option<&[L]>,
+    dx: Option<&mut [L]>,
 ) {
-    matvec_back(dy, &p[w..], x, inp, dx, &mut dp[w..]);
-    let s = s.copied().unwrap_or([1.0; LANES]);
-    let b = w + dy.len() * inp;
-    for (acc, d) in dp[b..b + dy.len()].iter_mut().zip(dy) {
-        fma_lanes(acc, d, &s);
+    let out = dy.len() / x.len().div_ceil(inp).max(1);
+    let rows = dy.len() / out;
+    debug_assert_eq!((rows * out, rows * inp), (dy.len(), x.len()));
+    let dw = &mut dp[w..w + out * inp];
+    for j in 0..out {
+        for i in 0..inp {
+            let mut acc = dw[j * inp + i];
+            for u in 0..rows {
+                fma_lanes(&mut acc, &dy[u * out + j], &x[u * inp + i]);
+            }
+            dw[j * inp + i] = acc;
+        }
     }
+    let db = &mut dp[w + out * inp..w + out * inp + out];
+    for (j, acc) in db.iter_mut().enumerate() {
+        let mut t = *acc;
+        for u in 0..rows {
+            match s {
+                Some(s) => fma_lanes(&mut t, &dy[u * out + j], &s[u]),
+                None => (0..LANES).for_each(|l| t[l] += dy[u * out + j][l]),
+            }
+        }
+        *acc = t;
+    }
+    let Some(dx) = dx else { return };
+    let wt = &p[w..w + out * inp];
+    for u in 0..rows {
+        for i in 0..inp {
+            let mut acc = dx[u * inp + i];
+            for j in 0..out {
+                fma_scalar(&mut acc, wt[j * inp + i], &dy[u * out + j]);
+            }
+            dx[u * inp + i] = acc;
+        }
+    }
+}
+
+/// `d` where a gradient is wanted, none where it would go unused.
+#[inline(always)]
+fn wanted(on: bool, d: &mut [L]) -> Option<&mut [L]> {
+    on.then_some(d)
 }
 
 #[inline(always)]
@@ -210,6 +231,7 @@ struct Group {
 }
 
 impl FusedGnn {
+    #[inline(always)]
     fn activate(&self, x: f32) -> f32 {
         match self.activation {
             Activation::Relu => x.max(0.0),
@@ -217,6 +239,7 @@ impl FusedGnn {
         }
     }
 
+    #[inline(always)]
     fn activate_grad(&self, pre: f32, out: f32) -> f32 {
         match self.activation {
             Activation::Relu => {
@@ -331,17 +354,13 @@ impl FusedGnn {
             let y = &group.y;
             // Obstacle features summed at every node, weighted by attention.
             let mut agg = vec![ZERO; n * inp];
-            for o in 0..n_obs {
-                let src = &h[(o + 2) * inp..(o + 3) * inp];
-                for u in 0..n {
-                    let w = y[(o + 2) * n + u];
-                    if u == o + 2 {
-                        continue;
+            for u in 0..n {
+                for k in 0..inp {
+                    let mut acc = ZERO;
+                    for o in (0..n_obs).filter(|&o| o + 2 != u) {
+                        fma_lanes(&mut acc, &y[(o + 2) * n + u], &h[(o + 2) * inp + k]);
                     }
-                    let dst = &mut agg[u * inp..(u + 1) * inp];
-                    for (d, s) in dst.iter_mut().zip(src) {
-                        fma_lanes(d, &w, s);
-                    }
+                    agg[u * inp + k] = acc;
                 }
             }
             let mut pre = vec![ZERO; n * out];
@@ -395,7 +414,12 @@ impl FusedGnn {
                     add_bias(o, &p[shape.b_self(2)..shape.b_self(2) + out], None);
                 }
             }
-            let next: Vec<L> = pre.iter().map(|x| x.map(|v| self.activate(v))).collect();
+            let mut next = vec![ZERO; pre.len()];
+            for (o, x) in next.iter_mut().zip(&pre) {
+                for l in 0..LANES {
+                    o[l] = self.activate(x[l]);
+                }
+            }
             group.agg.push(agg);
             group.pre.push(pre);
             group.h.push(next);
@@ -469,23 +493,29 @@ impl FusedGnn {
             }
             let mut dh_in = vec![ZERO; n * inp];
             let mut dagg = vec![ZERO; n * inp];
-            let node = |v: usize| &h[v * inp..(v + 1) * inp];
             let scaled = |d: &[L], s: &L| -> Vec<L> {
                 d.iter().map(|x| std::array::from_fn(|l| x[l] * s[l])).collect()
             };
             let (w_msg, w_self) = (|c| shape.w_msg(c), |t| shape.w_self(t));
-            let (r, t) = (0..inp, inp..2 * inp);
+            let (r, t, o) = (0..inp, inp..2 * inp, 2 * inp..n * inp);
+            let (dr_, dt, dobs) = (&dpre[..out], &dpre[out..2 * out], &dpre[2 * out..]);
+            // The first layer's input is data: no gradient to pass down.
+            let down = li > 0;
             // robot: from the target (1, scaled by its attention), the obstacles (3), itself
-            let dr_ = &dpre[..out];
+            let (dh_r, rest) = dh_in.split_at_mut(inp);
+            let (dh_t, dh_o) = rest.split_at_mut(inp);
+            let (da_r, rest) = dagg.split_at_mut(inp);
+            let (da_t, da_o) = rest.split_at_mut(inp);
+            let ys = &g.ysum;
             linear_back(
                 p,
                 dp,
                 w_msg(1),
                 inp,
                 &scaled(dr_, &y[n]),
-                node(1),
-                &mut dh_in[t.clone()],
+                &h[t.clone()],
                 None,
+                wanted(down, dh_t),
             );
             linear_back(
                 p,
@@ -494,21 +524,29 @@ impl FusedGnn {
                 inp,
                 dr_,
                 &agg[r.clone()],
-                &mut dagg[r.clone()],
-                Some(&g.ysum[0]),
+                Some(&ys[..1]),
+                wanted(down, da_r),
             );
-            linear_back(p, dp, w_self(0), inp, dr_, node(0), &mut dh_in[r.clone()], None);
+            linear_back(
+                p,
+                dp,
+                w_self(0),
+                inp,
+                dr_,
+                &h[r.clone()],
+                None,
+                wanted(down, dh_r),
+            );
             // target: from the robot (0, scaled), the obstacles (5), itself
-            let dt = &dpre[out..2 * out];
             linear_back(
                 p,
                 dp,
                 w_msg(0),
                 inp,
                 &scaled(dt, &y[1]),
-                node(0),
-                &mut dh_in[r.clone()],
+                &h[r.clone()],
                 None,
+                wanted(down, dh_r),
             );
             linear_back(
                 p,
@@ -517,46 +555,46 @@ impl FusedGnn {
                 inp,
                 dt,
                 &agg[t.clone()],
-                &mut dagg[t.clone()],
-                Some(&g.ysum[1]),
+                Some(&ys[1..2]),
+                wanted(down, da_t),
             );
-            linear_back(p, dp, w_self(1), inp, dt, node(1), &mut dh_in[t.clone()], None);
-            // obstacles: the other obstacles (6), themselves, and the shared
-            // robot (2) and target (4) messages, whose gradients sum over them
+            linear_back(p, dp, w_self(1), inp, dt, &h[t.clone()], None, wanted(down, dh_t));
+            // obstacles, all at once: the other obstacles (6), themselves, and
+            // the shared robot (2) and target (4) messages, whose gradients
+            // sum over them
+            linear_back(
+                p,
+                dp,
+                w_msg(6),
+                inp,
+                dobs,
+                &agg[o.clone()],
+                Some(&ys[2..]),
+                wanted(down, da_o),
+            );
+            linear_back(p, dp, w_self(2), inp, dobs, &h[o], None, wanted(down, dh_o));
             let (mut ds2, mut ds4) = (vec![ZERO; out], vec![ZERO; out]);
             for u in 0..n_obs {
-                let du = &dpre[(u + 2) * out..(u + 3) * out];
+                let du = &dobs[u * out..(u + 1) * out];
                 let (y0u, y1u) = (y[u + 2], y[n + u + 2]);
                 for (j, d) in du.iter().enumerate() {
                     fma_lanes(&mut ds2[j], &y0u, d);
                     fma_lanes(&mut ds4[j], &y1u, d);
                 }
-                let own = (u + 2) * inp..(u + 3) * inp;
-                linear_back(
-                    p,
-                    dp,
-                    w_msg(6),
-                    inp,
-                    du,
-                    &agg[own.clone()],
-                    &mut dagg[own.clone()],
-                    Some(&g.ysum[u + 2]),
-                );
-                linear_back(p, dp, w_self(2), inp, du, node(u + 2), &mut dh_in[own], None);
             }
-            linear_back(p, dp, w_msg(2), inp, &ds2, node(0), &mut dh_in[r], None);
-            linear_back(p, dp, w_msg(4), inp, &ds4, node(1), &mut dh_in[t], None);
+            linear_back(p, dp, w_msg(2), inp, &ds2, &h[r], None, wanted(down, dh_r));
+            linear_back(p, dp, w_msg(4), inp, &ds4, &h[t], None, wanted(down, dh_t));
+            if !down {
+                break;
+            }
             // The aggregation back to the obstacles' inputs.
             for o in 0..n_obs {
-                for u in 0..n {
-                    if u == o + 2 {
-                        continue;
+                for k in 0..inp {
+                    let mut acc = dh_in[(o + 2) * inp + k];
+                    for u in (0..n).filter(|&u| u != o + 2) {
+                        fma_lanes(&mut acc, &y[(o + 2) * n + u], &dagg[u * inp + k]);
                     }
-                    let w = y[(o + 2) * n + u];
-                    let (src, dst) = (&dagg[u * inp..(u + 1) * inp], (o + 2) * inp);
-                    for (d, s) in dh_in[dst..dst + inp].iter_mut().zip(src) {
-                        fma_lanes(d, &w, s);
-                    }
+                    dh_in[(o + 2) * inp + k] = acc;
                 }
             }
             dh = dh_in;

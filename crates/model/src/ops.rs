@@ -9,7 +9,10 @@
 //! - [`obstacle_pool`]: mean, max and min over the obstacles in one pass, the
 //!   max/min gradient going to one arg-extremum (candle's own would give every
 //!   tied element gradient 1);
-//! - [`fast_tanh`]: a rational approximation with backward `1 - y^2`.
+//! - [`fast_tanh`]: a rational approximation with backward `1 - y^2`;
+//! - [`add_bias`]: a bias broadcast over rows, whose gradient is a plain
+//!   column sum (candle's own backward of `broadcast_add` reduces over the
+//!   rows with its strided reduction, about 2 ms of a 13 ms minibatch step).
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 
@@ -227,6 +230,63 @@ impl CustomOp1 for ObstaclePool {
     }
 }
 
+/// `x + b` for `x` of shape `[.., F]` and `b` of shape `[F]`, with a
+/// backward that sums the gradient's rows in one contiguous pass.
+pub fn add_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op2(&b.contiguous()?, AddBias)
+}
+
+struct AddBias;
+
+impl CustomOp2 for AddBias {
+    fn name(&self) -> &'static str {
+        "add-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, self.name())?;
+        let b = f32_slice(s2, l2, self.name())?;
+        if l2.dims().len() != 1 || l1.dims().last() != Some(&b.len()) || b.is_empty() {
+            candle_core::bail!(
+                "add-bias: input {:?} and bias {:?} disagree",
+                l1.dims(),
+                l2.dims()
+            );
+        }
+        let mut out = x.to_vec();
+        for row in out.chunks_exact_mut(b.len()) {
+            for (o, &bj) in row.iter_mut().zip(b) {
+                *o += bj;
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let f = b.elem_count();
+        let g = grad.flatten_all()?.to_vec1::<f32>()?;
+        let mut db = vec![0.0f32; f];
+        for row in g.chunks_exact(f) {
+            for (d, &v) in db.iter_mut().zip(row) {
+                *d += v;
+            }
+        }
+        Ok((Some(grad.clone()), Some(Tensor::from_vec(db, f, b.device())?)))
+    }
+}
+
 /// `tanh`, as a rational approximation (max error about 1e-7 over the reals).
 pub fn fast_tanh(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(FastTanh)
@@ -405,6 +465,22 @@ mod tests {
         // Distinct values 0.05 apart: the finite difference never swaps an extremum.
         let distinct: Vec<f32> = (0..24).map(|i| ((i * 37) % 24) as f32 * 0.05 - 0.6).collect();
         check_grad(distinct, &[2, 4, 3], obstacle_pool);
+    }
+
+    #[test]
+    fn add_bias_adds_per_column_and_its_gradients_check() {
+        let dev = Device::Cpu;
+        let x = Tensor::new(&[[1.0f32, 2.0, 3.0], [4.0, 5.0, 6.0]], &dev).unwrap();
+        let b = Tensor::new(&[10.0f32, 20.0, 30.0], &dev).unwrap();
+        let out = add_bias(&x, &b).unwrap().to_vec2::<f32>().unwrap();
+        assert_eq!(out, vec![vec![11.0, 22.0, 33.0], vec![14.0, 25.0, 36.0]]);
+        assert!(add_bias(&x, &Tensor::new(&[1.0f32, 2.0], &dev).unwrap()).is_err());
+        let bias = values(3, 4);
+        check_grad(values(12, 2), &[2, 2, 3], |x| {
+            add_bias(x, &Tensor::new(bias.as_slice(), &dev)?)
+        });
+        let x = Tensor::from_vec(values(12, 2), (4, 3), &dev).unwrap();
+        check_grad(bias, &[3], |b| add_bias(&x, b));
     }
 
     #[test]
