@@ -10,6 +10,7 @@ use crate::batch::GraphBatch;
 use crate::config::ModelConfig;
 use crate::encoder::Encoder;
 use crate::fam_hgnn::Dense;
+use crate::fused_mlp::FusedMlp;
 use crate::ops;
 use crate::params::{orthogonal, ParamSet};
 
@@ -25,8 +26,8 @@ pub struct ActorCritic {
     pub params: ParamSet,
     /// The network before the heads.
     pub encoder: Encoder,
-    policy_head: Vec<Dense>,
-    value_head: Vec<Dense>,
+    policy_head: Head,
+    value_head: Head,
     /// `[ACTION_DIM]`.
     pub log_std: Tensor,
     config: ModelConfig,
@@ -50,7 +51,7 @@ impl ActorCritic {
         let mut rng = Pcg64Mcg::seed_from_u64(cfg.init_seed);
         let mut params = ParamSet::default();
         let encoder = Encoder::new(&mut params, &mut rng, cfg)?;
-        let policy_head = mlp(
+        let policy_head = Head::new(
             &mut params,
             &mut rng,
             "pi",
@@ -59,7 +60,7 @@ impl ActorCritic {
             ACTION_DIM,
             0.01,
         )?;
-        let value_head = mlp(
+        let value_head = Head::new(
             &mut params,
             &mut rng,
             "vf",
@@ -102,10 +103,18 @@ impl ActorCritic {
         self.heads(&Tensor::cat(&features, 0)?)
     }
 
-    /// The policy and value heads on the encoder's output.
+    /// The policy and value heads on the encoder's output (the fused op).
     pub fn heads(&self, features: &Tensor) -> Result<PolicyOutput> {
-        let mean = run_mlp(&self.policy_head, features)?;
-        let value = run_mlp(&self.value_head, features)?.squeeze(D::Minus1)?;
+        let mean = self.policy_head.forward(features)?;
+        let value = self.value_head.forward(features)?.squeeze(D::Minus1)?;
+        Ok(PolicyOutput { mean, value })
+    }
+
+    /// [`ActorCritic::heads`] op by op in candle: the reference the fused
+    /// heads are tested against.
+    pub fn heads_unfused(&self, features: &Tensor) -> Result<PolicyOutput> {
+        let mean = self.policy_head.forward_unfused(features)?;
+        let value = self.value_head.forward_unfused(features)?.squeeze(D::Minus1)?;
         Ok(PolicyOutput { mean, value })
     }
 
@@ -123,44 +132,68 @@ impl ActorCritic {
     }
 }
 
-/// Hidden layers with tanh, then a linear output layer.
-fn mlp(
-    params: &mut ParamSet,
-    rng: &mut Pcg64Mcg,
-    name: &str,
-    inp: usize,
-    hidden: &[usize],
-    out: usize,
-    out_gain: f32,
-) -> Result<Vec<Dense>> {
-    let mut layers = Vec::new();
-    let mut prev = inp;
-    let sizes = hidden
-        .iter()
-        .map(|&h| (h, std::f32::consts::SQRT_2))
-        .chain([(out, out_gain)]);
-    for (k, (size, gain)) in sizes.enumerate() {
-        let w = params.add(
-            format!("{name}.{k}.weight"),
-            orthogonal(rng, size, prev, gain),
-            &[size, prev],
-        )?;
-        let b = params.add(format!("{name}.{k}.bias"), vec![0.0; size], &[size])?;
-        layers.push(Dense { w, b });
-        prev = size;
-    }
-    Ok(layers)
+/// One head: hidden layers with tanh, then a linear output layer.
+#[derive(Debug, Clone)]
+struct Head {
+    layers: Vec<Dense>,
+    fused: FusedMlp,
 }
 
-fn run_mlp(layers: &[Dense], x: &Tensor) -> Result<Tensor> {
-    let mut h = x.clone();
-    for (k, layer) in layers.iter().enumerate() {
-        h = layer.apply(&h)?;
-        if k + 1 < layers.len() {
-            h = ops::fast_tanh(&h)?;
+impl Head {
+    /// Orthogonal weights (gain sqrt 2 hidden, `out_gain` for the output), zero biases.
+    fn new(
+        params: &mut ParamSet,
+        rng: &mut Pcg64Mcg,
+        name: &str,
+        inp: usize,
+        hidden: &[usize],
+        out: usize,
+        out_gain: f32,
+    ) -> Result<Self> {
+        let mut layers = Vec::new();
+        let mut prev = inp;
+        let sizes = hidden
+            .iter()
+            .map(|&h| (h, std::f32::consts::SQRT_2))
+            .chain([(out, out_gain)]);
+        for (k, (size, gain)) in sizes.enumerate() {
+            let w = params.add(
+                format!("{name}.{k}.weight"),
+                orthogonal(rng, size, prev, gain),
+                &[size, prev],
+            )?;
+            let b = params.add(format!("{name}.{k}.bias"), vec![0.0; size], &[size])?;
+            layers.push(Dense { w, b });
+            prev = size;
         }
+        let widths = std::iter::once(inp).chain(hidden.iter().copied()).chain([out]);
+        Ok(Self {
+            layers,
+            fused: FusedMlp::new(widths.collect()),
+        })
     }
-    Ok(h)
+
+    /// The fused op ([`crate::fused_mlp`]).
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut parts = Vec::with_capacity(2 * self.layers.len());
+        for layer in &self.layers {
+            parts.push(layer.w.flatten_all()?);
+            parts.push(layer.b.clone());
+        }
+        self.fused.apply(x, &Tensor::cat(&parts, 0)?)
+    }
+
+    /// Op by op.
+    fn forward_unfused(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        for (k, layer) in self.layers.iter().enumerate() {
+            h = layer.apply(&h)?;
+            if k + 1 < self.layers.len() {
+                h = ops::fast_tanh(&h)?;
+            }
+        }
+        Ok(h)
+    }
 }
 
 /// A Gaussian sample `mean + exp(log_std) * noise` (with `noise` standard

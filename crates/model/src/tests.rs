@@ -339,6 +339,66 @@ fn the_heads_and_the_log_prob() {
 }
 
 #[test]
+fn the_fused_heads_equal_the_op_by_op_ones_in_value_and_gradient() {
+    let dev = candle_core::Device::Cpu;
+    for head_sizes in [vec![64], vec![5, 3]] {
+        let cfg = ModelConfig {
+            head_sizes,
+            init_seed: 5,
+            ..ModelConfig::default()
+        };
+        let model = ActorCritic::new(&cfg).unwrap();
+        // Nudged off the zero biases, so that every term shows.
+        let flat: Vec<f32> = model
+            .params
+            .to_flat()
+            .unwrap()
+            .iter()
+            .enumerate()
+            .map(|(i, w)| w + 0.03 * ((i % 5) as f32 - 2.0))
+            .collect();
+        model.params.set_flat(&flat).unwrap();
+        // 13 rows of features, some far into tanh's flat tails.
+        let x: Vec<f32> = (0..13 * 40)
+            .map(|i| ((i * 37) % 41) as f32 * 0.15 - 3.0)
+            .collect();
+        let features = candle_core::Var::from_vec(x, (13, 40), &dev).unwrap();
+        let weights =
+            Tensor::from_vec((0..39).map(|i| (i % 7) as f32 - 3.0).collect(), (13, 3), &dev).unwrap();
+        let run = |fused: bool| {
+            let out = if fused {
+                model.heads(features.as_tensor())
+            } else {
+                model.heads_unfused(features.as_tensor())
+            }
+            .unwrap();
+            let both = Tensor::cat(&[out.mean, out.value.unsqueeze(1).unwrap()], 1).unwrap();
+            let grads = (&both * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            let dx = grads.get(features.as_tensor()).unwrap().flatten_all().unwrap();
+            (
+                both.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                model.params.flat_grads(&grads).unwrap(),
+                dx.to_vec1::<f32>().unwrap(),
+            )
+        };
+        let (fused, reference) = (run(true), run(false));
+        // The same kernel in the same order: the values agree exactly.
+        assert_eq!(fused.0, reference.0);
+        for (what, a, b) in [
+            ("parameter", &fused.1, &reference.1),
+            ("input", &fused.2, &reference.2),
+        ] {
+            let scale = b.iter().fold(1.0f32, |m, g| m.max(g.abs()));
+            let nonzero = a.iter().filter(|g| g.abs() > 1e-6).count();
+            assert!(nonzero > 200, "{what} gradients: only {nonzero} nonzero");
+            for (i, (x, y)) in a.iter().zip(b).enumerate() {
+                assert!((x - y).abs() < 1e-5 * scale, "{what} gradient {i}: {x} vs {y}");
+            }
+        }
+    }
+}
+
+#[test]
 fn the_parameter_layout_is_fixed_by_the_config() {
     let a = ActorCritic::new(&ModelConfig::default()).unwrap();
     let b = ActorCritic::new(&ModelConfig::default()).unwrap();

@@ -1,0 +1,264 @@
+//! A tanh MLP (the policy and value heads) as one candle custom op with a
+//! hand-written backward.
+//!
+//! Op by op, a head is a matmul, a broadcast bias, a tanh, a second matmul
+//! and bias, and candle's autograd allocates and copies around each of them
+//! (their backward took twice the forward). Here every layer is one `gemm`
+//! call into a buffer the op owns, with the bias and the tanh applied in the
+//! same pass; the backward is three `gemm` calls per layer. The arithmetic
+//! is the one of [`crate::fam_hgnn::Dense`] and [`crate::ops::fast_tanh`]
+//! (the same `gemm` kernel, the bias added after the product), so the
+//! forward pass gives the same numbers as the op-by-op network; the tests
+//! check value and gradient against it.
+
+use std::sync::{Arc, Mutex};
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+
+use crate::ops::{f32_slice, tanh_approx};
+
+/// `input -> hidden (tanh) -> ... -> output (linear)`, its parameters as one
+/// flat vector `[W_0, b_0, W_1, b_1, ...]`, each `W_l` `[out_l, in_l]` row-major.
+#[derive(Debug, Clone)]
+pub struct FusedMlp {
+    /// Layer widths, the input first: `[in, hidden..., out]`.
+    sizes: Vec<usize>,
+    /// The forward pass's layer outputs, kept for the backward of the same
+    /// call (each application gets its own op, hence its own cache).
+    cache: Arc<Mutex<Option<Vec<Vec<f32>>>>>,
+}
+
+impl FusedMlp {
+    /// The op for layers of widths `sizes` (input first, at least two).
+    pub fn new(sizes: Vec<usize>) -> Self {
+        assert!(
+            sizes.len() >= 2 && sizes.iter().all(|&s| s > 0),
+            "MLP widths {sizes:?}"
+        );
+        Self {
+            sizes,
+            cache: Default::default(),
+        }
+    }
+
+    /// Number of parameters the op expects.
+    pub fn param_count(&self) -> usize {
+        self.sizes.windows(2).map(|w| w[1] * w[0] + w[1]).sum()
+    }
+
+    /// `x` `[B, in]` through the network: `[B, out]`.
+    pub fn apply(&self, x: &Tensor, params: &Tensor) -> Result<Tensor> {
+        let op = Self {
+            cache: Default::default(),
+            ..self.clone()
+        };
+        x.contiguous()?.apply_op2(&params.contiguous()?, op)
+    }
+
+    fn layers(&self) -> impl Iterator<Item = (usize, usize, usize)> + '_ {
+        let mut offset = 0;
+        self.sizes.windows(2).map(move |w| {
+            let at = offset;
+            offset += w[1] * w[0] + w[1];
+            (w[0], w[1], at)
+        })
+    }
+
+    /// Every layer's output for `rows` inputs `x`, the last one linear.
+    fn forward(&self, x: &[f32], p: &[f32], rows: usize) -> Vec<Vec<f32>> {
+        let last = self.sizes.len() - 2;
+        let mut outputs: Vec<Vec<f32>> = Vec::with_capacity(last + 1);
+        for (l, (inp, out, at)) in self.layers().enumerate() {
+            let input = outputs.last().map_or(x, Vec::as_slice);
+            let (w, b) = (&p[at..at + out * inp], &p[at + out * inp..at + out * inp + out]);
+            let mut y = vec![0.0f32; rows * out];
+            // y = x W^T: W^T is W read column-major.
+            matmul(
+                &mut y,
+                Mat::row_major(input, rows, inp),
+                Mat::col_major(w, inp, out),
+            );
+            for row in y.chunks_exact_mut(out) {
+                for (v, &bj) in row.iter_mut().zip(b) {
+                    *v += bj;
+                }
+            }
+            if l < last {
+                y.iter_mut().for_each(|v| *v = tanh_approx(*v));
+            }
+            outputs.push(y);
+        }
+        outputs
+    }
+}
+
+/// A read-only matrix view for [`matmul`]: data and its strides.
+#[derive(Clone, Copy)]
+struct Mat<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    row_stride: usize,
+    col_stride: usize,
+}
+
+impl<'a> Mat<'a> {
+    fn row_major(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        Self {
+            data,
+            rows,
+            cols,
+            row_stride: cols,
+            col_stride: 1,
+        }
+    }
+
+    /// The `[rows, cols]` matrix stored column by column (the transpose of a
+    /// row-major `[cols, rows]` one).
+    fn col_major(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        Self {
+            data,
+            rows,
+            cols,
+            row_stride: 1,
+            col_stride: rows,
+        }
+    }
+}
+
+/// `dst = a b` for a row-major `dst`, one thread (the caller's).
+fn matmul(dst: &mut [f32], a: Mat, b: Mat) {
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    assert_eq!(b.rows, k, "matmul: inner sizes differ");
+    assert_eq!(dst.len(), m * n, "matmul: destination size");
+    for v in [a, b] {
+        if v.rows > 0 && v.cols > 0 {
+            let last = (v.rows - 1) * v.row_stride + (v.cols - 1) * v.col_stride;
+            assert!(last < v.data.len(), "matmul: a view runs past its data");
+        }
+    }
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        dst.fill(0.0);
+        return;
+    }
+    // SAFETY: every index gemm reads, `r * row_stride + c * col_stride` for
+    // `r < rows, c < cols`, lies in its slice (checked above), and the
+    // destination holds exactly `m * n` values with strides (n, 1).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.data.as_ptr(),
+            a.col_stride as isize,
+            a.row_stride as isize,
+            b.data.as_ptr(),
+            b.col_stride as isize,
+            b.row_stride as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+impl CustomOp2 for FusedMlp {
+    fn name(&self) -> &'static str {
+        "fused-mlp"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, p) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
+        let (rows, inp) = l1.shape().dims2()?;
+        if inp != self.sizes[0] || p.len() != self.param_count() {
+            candle_core::bail!(
+                "fused-mlp: input {:?} and {} parameters for widths {:?} ({} parameters)",
+                l1.dims(),
+                p.len(),
+                self.sizes,
+                self.param_count()
+            );
+        }
+        let mut outputs = self.forward(x, p, rows);
+        let out = outputs.last().expect("a layer").clone();
+        // The last output is the op's result: the backward needs only the hidden ones.
+        outputs.pop();
+        *self.cache.lock().expect("the cache lock") = Some(outputs);
+        let width = *self.sizes.last().expect("a width");
+        Ok((CpuStorage::F32(out), Shape::from((rows, width))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        params: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (rows, _) = x.dims2()?;
+        let xv = x.flatten_all()?.to_vec1::<f32>()?;
+        let p = params.to_vec1::<f32>()?;
+        let hidden = match self.cache.lock().expect("the cache lock").take() {
+            Some(h) if h.len() + 2 == self.sizes.len() => h,
+            _ => {
+                let mut all = self.forward(&xv, &p, rows);
+                all.pop();
+                all
+            }
+        };
+        let layers: Vec<_> = self.layers().collect();
+        let mut dp = vec![0.0f32; p.len()];
+        // The gradient at the current layer's pre-activation, `[rows, out]`.
+        let mut dy = grad.flatten_all()?.to_vec1::<f32>()?;
+        let mut dx = Vec::new();
+        for (l, &(inp, out, at)) in layers.iter().enumerate().rev() {
+            let input = if l == 0 { &xv } else { &hidden[l - 1] };
+            let w = &p[at..at + out * inp];
+            let (dw, rest) = dp[at..].split_at_mut(out * inp);
+            // dW = dy^T x; db = the column sums of dy; dx = dy W.
+            matmul(
+                dw,
+                Mat::col_major(&dy, out, rows),
+                Mat::row_major(input, rows, inp),
+            );
+            for row in dy.chunks_exact(out) {
+                for (d, &v) in rest[..out].iter_mut().zip(row) {
+                    *d += v;
+                }
+            }
+            dx = vec![0.0f32; rows * inp];
+            matmul(
+                &mut dx,
+                Mat::row_major(&dy, rows, out),
+                Mat::row_major(w, out, inp),
+            );
+            if l > 0 {
+                // Through the tanh of the layer below: 1 - y^2.
+                for (d, &y) in dx.iter_mut().zip(&hidden[l - 1]) {
+                    *d *= 1.0 - y * y;
+                }
+                dy = std::mem::take(&mut dx);
+            }
+        }
+        Ok((
+            Some(Tensor::from_vec(dx, (rows, self.sizes[0]), x.device())?),
+            Some(Tensor::from_vec(dp, p.len(), params.device())?),
+        ))
+    }
+}
