@@ -119,21 +119,60 @@ fn fma_scalar(d: &mut L, a: f32, b: &L) {
     *d = t;
 }
 
-/// `acc[j] += sum_i w[j * inp + i] * x[i]` for `j < out`.
+/// `acc[j] += sum_i w[j * inp + i] * x[i]` for `j < out` (times `scale`,
+/// lane by lane, where given). Four rows at a time: four independent sums
+/// share each load of `x` (one row alone is a chain of dependent adds).
+/// Each sum runs over `i` in order, as a row alone would.
+///
+/// The input widths of the paper's layers (6, 10, 8) get their own copies
+/// with the width a constant, so that the loop over `i` unrolls and `x`
+/// stays in registers; the arithmetic is the same.
 #[inline(always)]
 fn matvec_acc(acc: &mut [L], w: &[f32], x: &[L], inp: usize, scale: Option<&L>) {
-    for (j, a) in acc.iter_mut().enumerate() {
-        let row = &w[j * inp..(j + 1) * inp];
-        let mut s = ZERO;
-        for (wi, xi) in row.iter().zip(x) {
-            for l in 0..LANES {
-                s[l] += wi * xi[l];
+    match inp {
+        6 => matvec_acc_n::<6>(acc, w, x, scale),
+        8 => matvec_acc_n::<8>(acc, w, x, scale),
+        10 => matvec_acc_n::<10>(acc, w, x, scale),
+        _ => matvec_acc_dyn(acc, w, x, inp, scale),
+    }
+}
+
+#[inline(always)]
+fn matvec_acc_n<const N: usize>(acc: &mut [L], w: &[f32], x: &[L], scale: Option<&L>) {
+    let x: &[L; N] = x[..N].try_into().expect("N inputs");
+    matvec_acc_dyn(acc, w, x, N, scale)
+}
+
+#[inline(always)]
+fn matvec_acc_dyn(acc: &mut [L], w: &[f32], x: &[L], inp: usize, scale: Option<&L>) {
+    let x = &x[..inp];
+    let finish = |a: &mut L, s: &L| match scale {
+        Some(y) => (0..LANES).for_each(|l| a[l] += y[l] * s[l]),
+        None => (0..LANES).for_each(|l| a[l] += s[l]),
+    };
+    let mut blocks = acc.chunks_exact_mut(4);
+    let mut j = 0;
+    for block in &mut blocks {
+        let rows: [&[f32]; 4] = std::array::from_fn(|r| &w[(j + r) * inp..(j + r + 1) * inp]);
+        let mut s = [ZERO; 4];
+        for (i, xi) in x.iter().enumerate() {
+            for r in 0..4 {
+                fma_scalar(&mut s[r], rows[r][i], xi);
             }
         }
-        match scale {
-            Some(y) => (0..LANES).for_each(|l| a[l] += y[l] * s[l]),
-            None => (0..LANES).for_each(|l| a[l] += s[l]),
+        for (a, s) in block.iter_mut().zip(&s) {
+            finish(a, s);
         }
+        j += 4;
+    }
+    for a in blocks.into_remainder() {
+        let row = &w[j * inp..(j + 1) * inp];
+        let mut s = ZERO;
+        for (&wi, xi) in row.iter().zip(x) {
+            fma_scalar(&mut s, wi, xi);
+        }
+        finish(a, &s);
+        j += 1;
     }
 }
 
@@ -155,9 +194,47 @@ fn linear_back(
     s: Option<&[L]>,
     dx: Option<&mut [L]>,
 ) {
-    let out = dy.len() / x.len().div_ceil(inp).max(1);
-    let rows = dy.len() / out;
+    let rows = x.len() / inp;
+    let out = dy.len() / rows;
     debug_assert_eq!((rows * out, rows * inp), (dy.len(), x.len()));
+    // The paper's layers (6 -> 10 -> 8) with their widths as constants, as
+    // in `matvec_acc`.
+    match (inp, out) {
+        (6, 10) => linear_back_sized::<6, 10>(p, dp, w, dy, x, s, dx, rows),
+        (10, 8) => linear_back_sized::<10, 8>(p, dp, w, dy, x, s, dx, rows),
+        _ => linear_back_dyn(p, dp, w, inp, out, dy, x, s, dx, rows),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn linear_back_sized<const I: usize, const O: usize>(
+    p: &[f32],
+    dp: &mut [L],
+    w: usize,
+    dy: &[L],
+    x: &[L],
+    s: Option<&[L]>,
+    dx: Option<&mut [L]>,
+    rows: usize,
+) {
+    linear_back_dyn(p, dp, w, I, O, dy, x, s, dx, rows)
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn linear_back_dyn(
+    p: &[f32],
+    dp: &mut [L],
+    w: usize,
+    inp: usize,
+    out: usize,
+    dy: &[L],
+    x: &[L],
+    s: Option<&[L]>,
+    dx: Option<&mut [L]>,
+    rows: usize,
+) {
     let dw = &mut dp[w..w + out * inp];
     for j in 0..out {
         for i in 0..inp {
@@ -189,6 +266,35 @@ fn linear_back(
             }
             dx[u * inp + i] = acc;
         }
+    }
+}
+
+/// `dst[k] += sum_(v, w) w * x[v * dst.len() + k]` over the weighted rows
+/// `rows`, each sum in the order of `rows`, held in a register and written
+/// once; four `k` at a time, so that four independent sums share the loop
+/// (one alone is a chain of dependent adds).
+#[inline(always)]
+fn weighted_rows_acc(dst: &mut [L], x: &[L], rows: impl Iterator<Item = (usize, L)> + Clone) {
+    let width = dst.len();
+    let mut k = 0;
+    while k < width {
+        let block = (width - k).min(4);
+        let mut acc = [ZERO; 4];
+        acc[..block].copy_from_slice(&dst[k..k + block]);
+        for (v, w) in rows.clone() {
+            let src = &x[v * width + k..v * width + k + block];
+            if block == 4 {
+                for r in 0..4 {
+                    fma_lanes(&mut acc[r], &w, &src[r]);
+                }
+            } else {
+                for (a, xs) in acc.iter_mut().zip(src) {
+                    fma_lanes(a, &w, xs);
+                }
+            }
+        }
+        dst[k..k + block].copy_from_slice(&acc[..block]);
+        k += block;
     }
 }
 
@@ -231,14 +337,6 @@ struct Group {
 }
 
 impl FusedGnn {
-    #[inline(always)]
-    fn activate(&self, x: f32) -> f32 {
-        match self.activation {
-            Activation::Relu => x.max(0.0),
-            Activation::Tanh => crate::ops::tanh_approx(x),
-        }
-    }
-
     #[inline(always)]
     fn activate_grad(&self, pre: f32, out: f32) -> f32 {
         match self.activation {
@@ -355,13 +453,8 @@ impl FusedGnn {
             // Obstacle features summed at every node, weighted by attention.
             let mut agg = vec![ZERO; n * inp];
             for u in 0..n {
-                for k in 0..inp {
-                    let mut acc = ZERO;
-                    for o in (0..n_obs).filter(|&o| o + 2 != u) {
-                        fma_lanes(&mut acc, &y[(o + 2) * n + u], &h[(o + 2) * inp + k]);
-                    }
-                    agg[u * inp + k] = acc;
-                }
+                let from = (2..n).filter(|&v| v != u).map(|v| (v, y[v * n + u]));
+                weighted_rows_acc(&mut agg[u * inp..(u + 1) * inp], h, from);
             }
             let mut pre = vec![ZERO; n * out];
             let node = |v: usize| &h[v * inp..(v + 1) * inp];
@@ -414,11 +507,13 @@ impl FusedGnn {
                     add_bias(o, &p[shape.b_self(2)..shape.b_self(2) + out], None);
                 }
             }
-            let mut next = vec![ZERO; pre.len()];
-            for (o, x) in next.iter_mut().zip(&pre) {
-                for l in 0..LANES {
-                    o[l] = self.activate(x[l]);
-                }
+            let mut next = pre.clone();
+            match self.activation {
+                Activation::Relu => next.iter_mut().flatten().for_each(|v| *v = v.max(0.0)),
+                Activation::Tanh => next
+                    .iter_mut()
+                    .flatten()
+                    .for_each(|v| *v = crate::ops::tanh_approx(*v)),
             }
             group.agg.push(agg);
             group.pre.push(pre);
@@ -588,14 +683,9 @@ impl FusedGnn {
                 break;
             }
             // The aggregation back to the obstacles' inputs.
-            for o in 0..n_obs {
-                for k in 0..inp {
-                    let mut acc = dh_in[(o + 2) * inp + k];
-                    for u in (0..n).filter(|&u| u != o + 2) {
-                        fma_lanes(&mut acc, &y[(o + 2) * n + u], &dagg[u * inp + k]);
-                    }
-                    dh_in[(o + 2) * inp + k] = acc;
-                }
+            for v in 2..n {
+                let to = (0..n).filter(|&u| u != v).map(|u| (u, y[v * n + u]));
+                weighted_rows_acc(&mut dh_in[v * inp..(v + 1) * inp], &dagg, to);
             }
             dh = dh_in;
         }
