@@ -337,20 +337,6 @@ struct Group {
 }
 
 impl FusedGnn {
-    #[inline(always)]
-    fn activate_grad(&self, pre: f32, out: f32) -> f32 {
-        match self.activation {
-            Activation::Relu => {
-                if pre > 0.0 {
-                    1.0
-                } else {
-                    0.0
-                }
-            }
-            Activation::Tanh => 1.0 - out * out,
-        }
-    }
-
     /// [`FusedGnn::forward_group`], compiled for AVX2 where the CPU has it
     /// (the lane loops then run eight wide); the arithmetic, and so every
     /// result, is the same on either path.
@@ -525,6 +511,7 @@ impl FusedGnn {
 
     /// The readout of a group, `[5F]`, and the arg-extrema per feature
     /// (computed once, at the end of the forward pass).
+    #[inline(always)]
     fn readout(&self, g: &Group) -> (Vec<L>, Vec<[usize; LANES]>, Vec<[usize; LANES]>) {
         let f = self.last_out();
         let n_obs = g.n - 2;
@@ -533,25 +520,28 @@ impl FusedGnn {
         let (mut amax, mut amin) = (vec![[0usize; LANES]; f], vec![[0usize; LANES]; f]);
         out[..f].copy_from_slice(&h[..f]);
         out[f..2 * f].copy_from_slice(&h[f..2 * f]);
+        // Lane by lane, as vectors: the running sum, max and min, and the
+        // first obstacle holding each extremum.
         for k in 0..f {
-            for l in 0..LANES {
-                let (mut sum, mut imax, mut imin) = (0.0f32, 0, 0);
-                for o in 0..n_obs {
-                    let v = h[(o + 2) * f + k][l];
-                    sum += v;
-                    if v > h[(imax + 2) * f + k][l] {
-                        imax = o;
+            let first = h[2 * f + k];
+            let (mut sum, mut max, mut min) = (ZERO, first, first);
+            let (mut imax, mut imin) = ([0u32; LANES], [0u32; LANES]);
+            for o in 0..n_obs {
+                let v = h[(o + 2) * f + k];
+                for l in 0..LANES {
+                    sum[l] += v[l];
+                    if v[l] > max[l] {
+                        (max[l], imax[l]) = (v[l], o as u32);
                     }
-                    if v < h[(imin + 2) * f + k][l] {
-                        imin = o;
+                    if v[l] < min[l] {
+                        (min[l], imin[l]) = (v[l], o as u32);
                     }
                 }
-                out[2 * f + k][l] = sum / n_obs as f32;
-                out[3 * f + k][l] = h[(imax + 2) * f + k][l];
-                out[4 * f + k][l] = h[(imin + 2) * f + k][l];
-                amax[k][l] = imax;
-                amin[k][l] = imin;
             }
+            out[2 * f + k] = sum.map(|x| x / n_obs as f32);
+            (out[3 * f + k], out[4 * f + k]) = (max, min);
+            amax[k] = imax.map(|i| i as usize);
+            amin[k] = imin.map(|i| i as usize);
         }
         (out, amax, amin)
     }
@@ -580,10 +570,17 @@ impl FusedGnn {
             let (inp, out) = (shape.inp, shape.out);
             let (h, pre, next, agg) = (&g.h[li], &g.pre[li], &g.h[li + 1], &g.agg[li]);
             // Through the activation.
-            let mut dpre = vec![ZERO; n * out];
-            for i in 0..n * out {
-                for l in 0..LANES {
-                    dpre[i][l] = dh[i][l] * self.activate_grad(pre[i][l], next[i][l]);
+            let mut dpre = dh.clone();
+            match self.activation {
+                Activation::Relu => {
+                    for (d, p) in dpre.iter_mut().flatten().zip(pre.iter().flatten()) {
+                        *d *= if *p > 0.0 { 1.0 } else { 0.0 };
+                    }
+                }
+                Activation::Tanh => {
+                    for (d, y) in dpre.iter_mut().flatten().zip(next.iter().flatten()) {
+                        *d *= 1.0 - y * y;
+                    }
                 }
             }
             let mut dh_in = vec![ZERO; n * inp];
