@@ -78,17 +78,39 @@ impl FusedMlp {
                 Mat::row_major(input, rows, inp),
                 Mat::col_major(w, inp, out),
             );
-            for row in y.chunks_exact_mut(out) {
-                for (v, &bj) in row.iter_mut().zip(b) {
-                    *v += bj;
-                }
-            }
-            if l < last {
-                y.iter_mut().for_each(|v| *v = tanh_approx(*v));
-            }
+            add_bias_then_tanh(&mut y, b, l < last);
             outputs.push(y);
         }
         outputs
+    }
+}
+
+/// `y[r, j] += b[j]`, then `tanh` where asked: compiled for AVX2 where the
+/// CPU has it (eight lanes instead of four, the same arithmetic).
+fn add_bias_then_tanh(y: &mut [f32], b: &[f32], tanh: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        return unsafe { add_bias_then_tanh_avx2(y, b, tanh) };
+    }
+    add_bias_then_tanh_any(y, b, tanh)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn add_bias_then_tanh_avx2(y: &mut [f32], b: &[f32], tanh: bool) {
+    add_bias_then_tanh_any(y, b, tanh)
+}
+
+#[inline(always)]
+fn add_bias_then_tanh_any(y: &mut [f32], b: &[f32], tanh: bool) {
+    for row in y.chunks_exact_mut(b.len()) {
+        for (v, &bj) in row.iter_mut().zip(b) {
+            *v += bj;
+        }
+    }
+    if tanh {
+        y.iter_mut().for_each(|v| *v = tanh_approx(*v));
     }
 }
 
