@@ -742,20 +742,23 @@ impl CustomOp3 for FusedGnn {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let p = params.to_vec1::<f32>()?;
         let (b, n, _) = nodes.dims3()?;
-        let nodes_v = nodes.flatten_all()?.to_vec1::<f32>()?;
-        let att_v = att.flatten_all()?.to_vec1::<f32>()?;
         let gr = grad.flatten_all()?.to_vec1::<f32>()?;
         let width = 5 * self.last_out();
         let mut dp = vec![ZERO; p.len()];
         let cached = self.cache.lock().expect("the cache lock").take();
-        let mut cached = cached
-            .filter(|c| c.len() == b.div_ceil(LANES))
-            .map(Vec::into_iter);
-        for first in (0..b).step_by(LANES) {
-            let g = match cached.as_mut().and_then(Iterator::next) {
-                Some(g) => g,
-                None => self.forward_group_fast(&p, &nodes_v, &att_v, b, n, first),
-            };
+        let groups = match cached.filter(|c| c.len() == b.div_ceil(LANES)) {
+            Some(groups) => groups,
+            // No forward pass of this op to reuse: redo it.
+            None => {
+                let nodes_v = nodes.flatten_all()?.to_vec1::<f32>()?;
+                let att_v = att.flatten_all()?.to_vec1::<f32>()?;
+                (0..b)
+                    .step_by(LANES)
+                    .map(|first| self.forward_group_fast(&p, &nodes_v, &att_v, b, n, first))
+                    .collect()
+            }
+        };
+        for (g, first) in groups.into_iter().zip((0..b).step_by(LANES)) {
             let mut dr = vec![ZERO; width];
             for l in 0..LANES.min(b - first) {
                 for (k, d) in dr.iter_mut().enumerate() {
