@@ -495,11 +495,16 @@ impl FusedGnn {
             }
             let mut next = pre.clone();
             match self.activation {
-                Activation::Relu => next.iter_mut().flatten().for_each(|v| *v = v.max(0.0)),
-                Activation::Tanh => next
-                    .iter_mut()
-                    .flatten()
-                    .for_each(|v| *v = crate::ops::tanh_approx(*v)),
+                Activation::Relu => {
+                    for v in next.iter_mut() {
+                        (0..LANES).for_each(|l| v[l] = v[l].max(0.0));
+                    }
+                }
+                Activation::Tanh => {
+                    for v in next.iter_mut() {
+                        (0..LANES).for_each(|l| v[l] = crate::ops::tanh_approx(v[l]));
+                    }
+                }
             }
             group.agg.push(agg);
             group.pre.push(pre);
@@ -573,13 +578,13 @@ impl FusedGnn {
             let mut dpre = dh.clone();
             match self.activation {
                 Activation::Relu => {
-                    for (d, p) in dpre.iter_mut().flatten().zip(pre.iter().flatten()) {
-                        *d *= if *p > 0.0 { 1.0 } else { 0.0 };
+                    for (d, p) in dpre.iter_mut().zip(pre) {
+                        (0..LANES).for_each(|l| d[l] *= if p[l] > 0.0 { 1.0 } else { 0.0 });
                     }
                 }
                 Activation::Tanh => {
-                    for (d, y) in dpre.iter_mut().flatten().zip(next.iter().flatten()) {
-                        *d *= 1.0 - y * y;
+                    for (d, y) in dpre.iter_mut().zip(next) {
+                        (0..LANES).for_each(|l| d[l] *= 1.0 - y[l] * y[l]);
                     }
                 }
             }
