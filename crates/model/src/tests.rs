@@ -342,22 +342,8 @@ fn the_heads_and_the_log_prob() {
 fn the_fused_heads_equal_the_op_by_op_ones_in_value_and_gradient() {
     let dev = candle_core::Device::Cpu;
     for head_sizes in [vec![64], vec![5, 3]] {
-        let cfg = ModelConfig {
-            head_sizes,
-            init_seed: 5,
-            ..ModelConfig::default()
-        };
-        let model = ActorCritic::new(&cfg).unwrap();
         // Nudged off the zero biases, so that every term shows.
-        let flat: Vec<f32> = model
-            .params
-            .to_flat()
-            .unwrap()
-            .iter()
-            .enumerate()
-            .map(|(i, w)| w + 0.03 * ((i % 5) as f32 - 2.0))
-            .collect();
-        model.params.set_flat(&flat).unwrap();
+        let model = nudged(ModelKind::FamHgnn, |c| c.head_sizes = head_sizes);
         // 13 rows of features, some far into tanh's flat tails.
         let x: Vec<f32> = (0..13 * 40)
             .map(|i| ((i * 37) % 41) as f32 * 0.15 - 3.0)
