@@ -175,12 +175,7 @@ impl Head {
 
     /// The fused op ([`crate::fused_mlp`]).
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut parts = Vec::with_capacity(2 * self.layers.len());
-        for layer in &self.layers {
-            parts.push(layer.w.flatten_all()?);
-            parts.push(layer.b.clone());
-        }
-        self.fused.apply(x, &Tensor::cat(&parts, 0)?)
+        self.fused.apply(x, &Dense::flat(&self.layers)?)
     }
 
     /// Op by op.

@@ -74,6 +74,18 @@ impl Dense {
     pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
         crate::ops::add_bias(&self.matmul(x)?, &self.b)
     }
+
+    /// The layers' parameters as one flat tensor `[W_0, b_0, W_1, b_1, ...]`
+    /// (each weight row-major): what the fused ops take, with the gradient
+    /// flowing back to every layer's tensors.
+    pub fn flat<'a>(layers: impl IntoIterator<Item = &'a Dense>) -> Result<Tensor> {
+        let mut parts = Vec::new();
+        for layer in layers {
+            parts.push(layer.w.flatten_all()?);
+            parts.push(layer.b.clone());
+        }
+        Tensor::cat(&parts, 0)
+    }
 }
 
 /// One heterogeneous graph layer: a message weight per edge type, a
@@ -295,14 +307,11 @@ impl FamHgnn {
     /// over the batch with a hand-written backward.
     pub fn forward(&self, batch: &GraphBatch) -> Result<Tensor> {
         let attention = self.edge_weights(batch)?;
-        let mut parts = Vec::new();
-        for layer in &self.layers {
-            for d in layer.msg.iter().chain(&layer.self_loop) {
-                parts.push(d.w.flatten_all()?);
-                parts.push(d.b.clone());
-            }
-        }
-        let params = Tensor::cat(&parts, 0)?;
+        let params = Dense::flat(
+            self.layers
+                .iter()
+                .flat_map(|layer| layer.msg.iter().chain(&layer.self_loop)),
+        )?;
         self.fused.apply(&params, &batch.nodes, &attention)
     }
 

@@ -15,7 +15,7 @@ use std::sync::{Arc, Mutex};
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
-use crate::ops::{f32_slice, tanh_approx};
+use crate::ops::{add_to_rows, f32_slice, sum_rows_into, tanh_approx};
 
 /// `input -> hidden (tanh) -> ... -> output (linear)`, its parameters as one
 /// flat vector `[W_0, b_0, W_1, b_1, ...]`, each `W_l` `[out_l, in_l]` row-major.
@@ -104,11 +104,7 @@ unsafe fn add_bias_then_tanh_avx2(y: &mut [f32], b: &[f32], tanh: bool) {
 
 #[inline(always)]
 fn add_bias_then_tanh_any(y: &mut [f32], b: &[f32], tanh: bool) {
-    for row in y.chunks_exact_mut(b.len()) {
-        for (v, &bj) in row.iter_mut().zip(b) {
-            *v += bj;
-        }
-    }
+    add_to_rows(y, b);
     if tanh {
         y.iter_mut().for_each(|v| *v = tanh_approx(*v));
     }
@@ -218,9 +214,8 @@ impl CustomOp2 for FusedMlp {
             );
         }
         let mut outputs = self.forward(x, p, rows);
-        let out = outputs.last().expect("a layer").clone();
         // The last output is the op's result: the backward needs only the hidden ones.
-        outputs.pop();
+        let out = outputs.pop().expect("a layer");
         *self.cache.lock().expect("the cache lock") = Some(outputs);
         let width = *self.sizes.last().expect("a width");
         Ok((CpuStorage::F32(out), Shape::from((rows, width))))
@@ -259,11 +254,7 @@ impl CustomOp2 for FusedMlp {
                 Mat::col_major(&dy, out, rows),
                 Mat::row_major(input, rows, inp),
             );
-            for row in dy.chunks_exact(out) {
-                for (d, &v) in rest[..out].iter_mut().zip(row) {
-                    *d += v;
-                }
-            }
+            sum_rows_into(&mut rest[..out], &dy);
             dx = vec![0.0f32; rows * inp];
             matmul(
                 &mut dx,

@@ -260,11 +260,7 @@ impl CustomOp2 for AddBias {
             );
         }
         let mut out = x.to_vec();
-        for row in out.chunks_exact_mut(b.len()) {
-            for (o, &bj) in row.iter_mut().zip(b) {
-                *o += bj;
-            }
-        }
+        add_to_rows(&mut out, b);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -278,12 +274,29 @@ impl CustomOp2 for AddBias {
         let f = b.elem_count();
         let g = grad.flatten_all()?.to_vec1::<f32>()?;
         let mut db = vec![0.0f32; f];
-        for row in g.chunks_exact(f) {
-            for (d, &v) in db.iter_mut().zip(row) {
-                *d += v;
-            }
-        }
+        sum_rows_into(&mut db, &g);
         Ok((Some(grad.clone()), Some(Tensor::from_vec(db, f, b.device())?)))
+    }
+}
+
+/// `y[r, j] += b[j]` for every row `r` of the row-major `y` (rows of `b.len()`).
+#[inline(always)]
+pub(crate) fn add_to_rows(y: &mut [f32], b: &[f32]) {
+    for row in y.chunks_exact_mut(b.len()) {
+        for (v, &bj) in row.iter_mut().zip(b) {
+            *v += bj;
+        }
+    }
+}
+
+/// `sums[j] += g[r, j]` over every row `r` of the row-major `g` (rows of
+/// `sums.len()`): a bias's gradient.
+#[inline(always)]
+pub(crate) fn sum_rows_into(sums: &mut [f32], g: &[f32]) {
+    for row in g.chunks_exact(sums.len()) {
+        for (d, &v) in sums.iter_mut().zip(row) {
+            *d += v;
+        }
     }
 }
 
