@@ -321,9 +321,9 @@ struct Group {
     /// `y[src * n + dst]`.
     y: Vec<L>,
     /// Layer inputs: `h[layer][node * f + k]`, and the last layer's output.
+    /// (No pre-activations: both activations' derivatives follow from the
+    /// output, ReLU's as `h > 0`, which holds exactly where `pre > 0` does.)
     h: Vec<Vec<L>>,
-    /// Pre-activations per layer.
-    pre: Vec<Vec<L>>,
     /// Per layer: aggregated obstacle features at each node, `[node * inp + k]`.
     agg: Vec<Vec<L>>,
     /// `sum_o y(o -> u)` for each node.
@@ -334,6 +334,29 @@ struct Group {
     /// gradient goes to them).
     argmax: Vec<[usize; LANES]>,
     argmin: Vec<[usize; LANES]>,
+}
+
+/// The backward pass's working buffers, reused from group to group (fresh
+/// ones per group were a third of the backward's instructions, most of it in
+/// the allocator's zeroing path).
+#[derive(Debug, Default)]
+struct BackScratch {
+    dh: Vec<L>,
+    dpre: Vec<L>,
+    dh_in: Vec<L>,
+    dagg: Vec<L>,
+    dr_scaled: Vec<L>,
+    dt_scaled: Vec<L>,
+    ds2: Vec<L>,
+    ds4: Vec<L>,
+}
+
+/// `v` as `len` zeros, keeping its allocation.
+#[inline(always)]
+fn zeroed(v: &mut Vec<L>, len: usize) -> &mut [L] {
+    v.clear();
+    v.resize(len, ZERO);
+    v
 }
 
 impl FusedGnn {
@@ -372,19 +395,26 @@ impl FusedGnn {
     }
 
     /// [`FusedGnn::backward_group`], compiled for AVX2 where the CPU has it.
-    fn backward_group_fast(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [L]) {
+    fn backward_group_fast(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [L], scratch: &mut BackScratch) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2, checked just above.
-            return unsafe { self.backward_group_avx2(p, g, dr, dp) };
+            return unsafe { self.backward_group_avx2(p, g, dr, dp, scratch) };
         }
-        self.backward_group(p, g, dr, dp)
+        self.backward_group(p, g, dr, dp, scratch)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn backward_group_avx2(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [L]) {
-        self.backward_group(p, g, dr, dp)
+    unsafe fn backward_group_avx2(
+        &self,
+        p: &[f32],
+        g: &Group,
+        dr: &[L],
+        dp: &mut [L],
+        scratch: &mut BackScratch,
+    ) {
+        self.backward_group(p, g, dr, dp, scratch)
     }
 
     /// Loads graphs `first..first + 8` (zero-padded past `b`) and runs the forward pass.
@@ -425,7 +455,6 @@ impl FusedGnn {
             n,
             y,
             h: vec![h0],
-            pre: Vec::new(),
             agg: Vec::new(),
             ysum,
             readout: Vec::new(),
@@ -493,22 +522,21 @@ impl FusedGnn {
                     add_bias(o, &p[shape.b_self(2)..shape.b_self(2) + out], None);
                 }
             }
-            let mut next = pre.clone();
+            // The activation, in place: `pre` becomes the next layer's input.
             match self.activation {
                 Activation::Relu => {
-                    for v in next.iter_mut() {
+                    for v in pre.iter_mut() {
                         (0..LANES).for_each(|l| v[l] = v[l].max(0.0));
                     }
                 }
                 Activation::Tanh => {
-                    for v in next.iter_mut() {
+                    for v in pre.iter_mut() {
                         (0..LANES).for_each(|l| v[l] = crate::ops::tanh_approx(v[l]));
                     }
                 }
             }
             group.agg.push(agg);
-            group.pre.push(pre);
-            group.h.push(next);
+            group.h.push(pre);
         }
         (group.readout, group.argmax, group.argmin) = self.readout(&group);
         group
@@ -553,33 +581,46 @@ impl FusedGnn {
 
     /// Accumulates the parameter gradients of one group into `dp` (lanes).
     #[inline(always)]
-    fn backward_group(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [L]) {
+    fn backward_group(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [L], scratch: &mut BackScratch) {
         let f = self.last_out();
         let (n, n_obs) = (g.n, g.n - 2);
         let (amax, amin) = (&g.argmax, &g.argmin);
-        // Readout back to the last embeddings.
-        let mut dh = vec![ZERO; n * f];
-        dh[..2 * f].copy_from_slice(&dr[..2 * f]);
+        let BackScratch {
+            dh: dh_v,
+            dpre,
+            dh_in: dh_in_v,
+            dagg: dagg_v,
+            dr_scaled,
+            dt_scaled,
+            ds2,
+            ds4,
+        } = scratch;
+        // Readout back to the last embeddings: the mean's share to every
+        // obstacle, then each extremum's to the obstacle holding it.
+        let dh_out = zeroed(dh_v, n * f);
+        dh_out[..2 * f].copy_from_slice(&dr[..2 * f]);
         for k in 0..f {
+            let mean = dr[2 * f + k].map(|d| d / n_obs as f32);
+            for o in 0..n_obs {
+                let d = &mut dh_out[(o + 2) * f + k];
+                (0..LANES).for_each(|l| d[l] += mean[l]);
+            }
             for l in 0..LANES {
-                let mean = dr[2 * f + k][l] / n_obs as f32;
-                for o in 0..n_obs {
-                    dh[(o + 2) * f + k][l] += mean;
-                }
-                dh[(amax[k][l] + 2) * f + k][l] += dr[3 * f + k][l];
-                dh[(amin[k][l] + 2) * f + k][l] += dr[4 * f + k][l];
+                dh_out[(amax[k][l] + 2) * f + k][l] += dr[3 * f + k][l];
+                dh_out[(amin[k][l] + 2) * f + k][l] += dr[4 * f + k][l];
             }
         }
         let y = &g.y;
         for (li, shape) in self.layers.iter().enumerate().rev() {
             let (inp, out) = (shape.inp, shape.out);
-            let (h, pre, next, agg) = (&g.h[li], &g.pre[li], &g.h[li + 1], &g.agg[li]);
+            let (h, next, agg) = (&g.h[li], &g.h[li + 1], &g.agg[li]);
             // Through the activation.
-            let mut dpre = dh.clone();
+            dpre.clear();
+            dpre.extend_from_slice(dh_v);
             match self.activation {
                 Activation::Relu => {
-                    for (d, p) in dpre.iter_mut().zip(pre) {
-                        (0..LANES).for_each(|l| d[l] *= if p[l] > 0.0 { 1.0 } else { 0.0 });
+                    for (d, y) in dpre.iter_mut().zip(next) {
+                        (0..LANES).for_each(|l| d[l] *= if y[l] > 0.0 { 1.0 } else { 0.0 });
                     }
                 }
                 Activation::Tanh => {
@@ -588,10 +629,11 @@ impl FusedGnn {
                     }
                 }
             }
-            let mut dh_in = vec![ZERO; n * inp];
-            let mut dagg = vec![ZERO; n * inp];
-            let scaled = |d: &[L], s: &L| -> Vec<L> {
-                d.iter().map(|x| std::array::from_fn(|l| x[l] * s[l])).collect()
+            let dh_in = zeroed(dh_in_v, n * inp);
+            let dagg = zeroed(dagg_v, n * inp);
+            let scaled = |to: &mut Vec<L>, d: &[L], s: &L| {
+                to.clear();
+                to.extend(d.iter().map(|x| -> L { std::array::from_fn(|l| x[l] * s[l]) }));
             };
             let (w_msg, w_self) = (|c| shape.w_msg(c), |t| shape.w_self(t));
             let (r, t, o) = (0..inp, inp..2 * inp, 2 * inp..n * inp);
@@ -604,12 +646,14 @@ impl FusedGnn {
             let (da_r, rest) = dagg.split_at_mut(inp);
             let (da_t, da_o) = rest.split_at_mut(inp);
             let ys = &g.ysum;
+            scaled(dr_scaled, dr_, &y[n]);
+            scaled(dt_scaled, dt, &y[1]);
             linear_back(
                 p,
                 dp,
                 w_msg(1),
                 inp,
-                &scaled(dr_, &y[n]),
+                dr_scaled,
                 &h[t.clone()],
                 None,
                 wanted(down, dh_t),
@@ -640,7 +684,7 @@ impl FusedGnn {
                 dp,
                 w_msg(0),
                 inp,
-                &scaled(dt, &y[1]),
+                dt_scaled,
                 &h[r.clone()],
                 None,
                 wanted(down, dh_r),
@@ -670,7 +714,7 @@ impl FusedGnn {
                 wanted(down, da_o),
             );
             linear_back(p, dp, w_self(2), inp, dobs, &h[o], None, wanted(down, dh_o));
-            let (mut ds2, mut ds4) = (vec![ZERO; out], vec![ZERO; out]);
+            let (ds2, ds4) = (zeroed(ds2, out), zeroed(ds4, out));
             for u in 0..n_obs {
                 let du = &dobs[u * out..(u + 1) * out];
                 let (y0u, y1u) = (y[u + 2], y[n + u + 2]);
@@ -679,17 +723,17 @@ impl FusedGnn {
                     fma_lanes(&mut ds4[j], &y1u, d);
                 }
             }
-            linear_back(p, dp, w_msg(2), inp, &ds2, &h[r], None, wanted(down, dh_r));
-            linear_back(p, dp, w_msg(4), inp, &ds4, &h[t], None, wanted(down, dh_t));
+            linear_back(p, dp, w_msg(2), inp, ds2, &h[r], None, wanted(down, dh_r));
+            linear_back(p, dp, w_msg(4), inp, ds4, &h[t], None, wanted(down, dh_t));
             if !down {
                 break;
             }
             // The aggregation back to the obstacles' inputs.
             for v in 2..n {
                 let to = (0..n).filter(|&u| u != v).map(|u| (u, y[v * n + u]));
-                weighted_rows_acc(&mut dh_in[v * inp..(v + 1) * inp], &dagg, to);
+                weighted_rows_acc(&mut dh_in[v * inp..(v + 1) * inp], dagg, to);
             }
-            dh = dh_in;
+            std::mem::swap(dh_v, dh_in_v);
         }
     }
 }
@@ -763,14 +807,15 @@ impl CustomOp3 for FusedGnn {
                     .collect()
             }
         };
+        let (mut dr, mut scratch) = (Vec::new(), BackScratch::default());
         for (g, first) in groups.into_iter().zip((0..b).step_by(LANES)) {
-            let mut dr = vec![ZERO; width];
+            let dr = zeroed(&mut dr, width);
             for l in 0..LANES.min(b - first) {
                 for (k, d) in dr.iter_mut().enumerate() {
                     d[l] = gr[(first + l) * width + k];
                 }
             }
-            self.backward_group_fast(&p, &g, &dr, &mut dp);
+            self.backward_group_fast(&p, &g, dr, &mut dp, &mut scratch);
         }
         let flat: Vec<f32> = dp.iter().map(|x| x.iter().sum()).collect();
         Ok((
