@@ -276,25 +276,28 @@ fn linear_back_dyn(
 #[inline(always)]
 fn weighted_rows_acc(dst: &mut [L], x: &[L], rows: impl Iterator<Item = (usize, L)> + Clone) {
     let width = dst.len();
+    let mut blocks = dst.chunks_exact_mut(4);
     let mut k = 0;
-    while k < width {
-        let block = (width - k).min(4);
-        let mut acc = [ZERO; 4];
-        acc[..block].copy_from_slice(&dst[k..k + block]);
+    // Fixed-size copies in and out: a slice copy of a run-time length was a
+    // call to `memmove` per block.
+    for block in &mut blocks {
+        let mut acc: [L; 4] = (&*block).try_into().expect("a block of four");
         for (v, w) in rows.clone() {
-            let src = &x[v * width + k..v * width + k + block];
-            if block == 4 {
-                for r in 0..4 {
-                    fma_lanes(&mut acc[r], &w, &src[r]);
-                }
-            } else {
-                for (a, xs) in acc.iter_mut().zip(src) {
-                    fma_lanes(a, &w, xs);
-                }
+            let src: &[L; 4] = x[v * width + k..v * width + k + 4].try_into().expect("four");
+            for r in 0..4 {
+                fma_lanes(&mut acc[r], &w, &src[r]);
             }
         }
-        dst[k..k + block].copy_from_slice(&acc[..block]);
-        k += block;
+        block.copy_from_slice(&acc);
+        k += 4;
+    }
+    for d in blocks.into_remainder() {
+        let mut acc = *d;
+        for (v, w) in rows.clone() {
+            fma_lanes(&mut acc, &w, &x[v * width + k]);
+        }
+        *d = acc;
+        k += 1;
     }
 }
 
@@ -454,13 +457,14 @@ impl FusedGnn {
         let mut group = Group {
             n,
             y,
-            h: vec![h0],
-            agg: Vec::new(),
+            h: Vec::with_capacity(self.layers.len() + 1),
+            agg: Vec::with_capacity(self.layers.len()),
             ysum,
             readout: Vec::new(),
             argmax: Vec::new(),
             argmin: Vec::new(),
         };
+        group.h.push(h0);
         for shape in &self.layers {
             let (inp, out) = (shape.inp, shape.out);
             let h = group.h.last().expect("the input");
@@ -493,16 +497,16 @@ impl FusedGnn {
                 matvec_acc(t, &p[shape.w_self(1)..], node(1), inp, None);
                 add_bias(t, &p[shape.b_self(1)..shape.b_self(1) + out], None);
                 // obstacles: robot (2) and target (4) messages computed once
-                let mut s2 = vec![ZERO; out];
-                matvec_acc(&mut s2, &p[shape.w_msg(2)..], node(0), inp, None);
-                add_bias(&mut s2, &p[shape.b_msg(2)..shape.b_msg(2) + out], None);
-                let mut s4 = vec![ZERO; out];
-                matvec_acc(&mut s4, &p[shape.w_msg(4)..], node(1), inp, None);
-                add_bias(&mut s4, &p[shape.b_msg(4)..shape.b_msg(4) + out], None);
+                let mut s24 = vec![ZERO; 2 * out];
+                let (s2, s4) = s24.split_at_mut(out);
+                matvec_acc(s2, &p[shape.w_msg(2)..], node(0), inp, None);
+                add_bias(s2, &p[shape.b_msg(2)..shape.b_msg(2) + out], None);
+                matvec_acc(s4, &p[shape.w_msg(4)..], node(1), inp, None);
+                add_bias(s4, &p[shape.b_msg(4)..shape.b_msg(4) + out], None);
                 for u in 0..n_obs {
                     let o = &mut obs[u * out..(u + 1) * out];
                     let (y0u, y1u) = (y[u + 2], y[n + u + 2]);
-                    for (oj, (a, b)) in o.iter_mut().zip(s2.iter().zip(&s4)) {
+                    for (oj, (a, b)) in o.iter_mut().zip(s2.iter().zip(&*s4)) {
                         fma_lanes(oj, &y0u, a);
                         fma_lanes(oj, &y1u, b);
                     }
