@@ -340,8 +340,8 @@ struct Group {
 }
 
 /// The backward pass's working buffers, reused from group to group (fresh
-/// ones per group were a third of the backward's instructions, most of it in
-/// the allocator's zeroing path).
+/// ones per group were a fifth of the backward's instructions under
+/// callgrind, most of it in the allocator's zeroing path).
 #[derive(Debug, Default)]
 struct BackScratch {
     dh: Vec<L>,
