@@ -27,7 +27,7 @@ while [ $# -gt 0 ]; do
     --actors) actors="$2"; shift 2 ;;
     --no-restart) restart=0; shift ;;
     --learner-timeout) timeout="$2"; shift 2 ;;
-    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
+    -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit 0 ;;
     *) echo "launch-actors.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
   esac
 done

@@ -38,7 +38,7 @@ while [ $# -gt 0 ]; do
     --stop-after) extra+=(--stop-after "$2"); shift 2 ;;
     --listen) listen="$2"; shift 2 ;;
     --remote-actors) remote="$2"; shift 2 ;;
-    -h|--help) sed -n '2,21p' "$0"; exit 0 ;;
+    -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit 0 ;;
     *) echo "launch.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
   esac
 done

@@ -33,7 +33,7 @@ while [ $# -gt 0 ]; do
     --budget) budget="$2"; shift 2 ;;
     --jobs) jobs="$2"; shift 2 ;;
     --no-studies) studies=0; shift ;;
-    -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
+    -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit 0 ;;
     *) echo "reproduce.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -124,6 +124,9 @@ names="$(experiments)"
 total="$(echo "$names" | wc -l)"
 say "$total runs, budget $budget iterations each, $jobs at a time; runs in $runs"
 echo "$names" | xargs -P "$jobs" -I{} bash -c 'run_one "$@"' _ {}
+
+# The machine the runs train on, named in RESULTS.md.
+[ -f "$exp/machine.txt" ] || echo "$(nproc) cores of an $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //')" > "$exp/machine.txt"
 
 say "APF, the learning-free baseline"
 if [ ! -f "$exp/apf.json" ]; then

@@ -56,7 +56,10 @@ fn bench_transport_times_every_message_of_both_transports() {
             );
         }
     }
-    assert_eq!(f(&r, "chunk_bytes"), 48.0 + 256.0 * 1760.0);
+    assert_eq!(
+        f(&r, "chunk_bytes"),
+        std::mem::size_of::<shm_types::TrajectoryChunk>() as f64
+    );
     assert_run_gone(&run);
 }
 

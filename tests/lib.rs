@@ -84,10 +84,10 @@ pub fn metrics(run_dir: &Path) -> Vec<String> {
 /// Asserts that nothing of the run is left in shared memory: no node, alive
 /// or dead (this check cleans nothing up itself).
 pub fn assert_run_gone(run: &str) {
-    actor::transport::quiet_logging();
-    let left = actor::transport::run_nodes(run).unwrap();
+    actor::process::transport::quiet_logging();
+    let left = actor::process::transport::run_nodes(run).unwrap();
     assert!(left.is_empty(), "run {run} left nodes behind: {left:?}");
-    let prefix = actor::transport::domain_prefix(run);
+    let prefix = actor::process::transport::domain_prefix(run);
     let files: Vec<String> = std::fs::read_dir("/dev/shm")
         .map(|d| {
             d.flatten()

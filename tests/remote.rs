@@ -13,7 +13,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use learner::netns::Netns;
+use learner::bench::netns::Netns;
 
 use e2e::{assert_run_gone, bin_dir, column, command, root, temp_dir, wait_for, wait_until};
 

@@ -61,7 +61,7 @@ fn launch_sh_runs_the_smoke_config_with_two_actors() {
         String::from_utf8_lossy(&out.stdout).contains(run_dir.to_str().unwrap()),
         "it names the run directory"
     );
-    let smoke = actor::config::Config::load(&root().join("configs/smoke.toml")).unwrap();
+    let smoke = model::config::Config::load(&root().join("configs/smoke.toml")).unwrap();
     assert_eq!(
         metrics(&run_dir).len(),
         smoke.ppo.iterations,

@@ -1,0 +1,323 @@
+//! The `actor` command: FAM on given scenes, policy evaluation, world
+//! benchmarks and episode rendering.
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use actor::policy::apf::Apf;
+use actor::policy::network::NetworkPolicy;
+use actor::policy::Policy;
+use actor::tools::eval::{evaluate, EvalRow};
+use actor::world::fam::Fam;
+use model::config::{check_obstacle_count, Config};
+
+/// candle allocates a fresh buffer for every op; glibc's malloc returns and
+/// re-faults those pages constantly, mimalloc keeps them (measured in
+/// bench/tried.md).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(
+    name = "actor",
+    version,
+    about = "FAM-HGNN actor: the obstacle-avoidance world, FAM, APF"
+)]
+struct Cli {
+    /// TOML config (default: the built-in SPEC values, as in configs/paper.toml).
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Computes x1, x2 and the attention of every edge of scenes in the
+    /// format of shared/fam_vectors.json; prints the same JSON to stdout.
+    Fam {
+        /// JSON file with `{"scenes": [{"nodes": [[px, py, vx, vy, hx, hy], ...]}]}`.
+        #[arg(long)]
+        input: PathBuf,
+    },
+    /// Evaluates a policy over obstacle counts (the size-transfer table).
+    Eval {
+        /// `apf`, or the path of a trained checkpoint.
+        #[arg(long)]
+        policy: String,
+        /// Comma-separated obstacle counts.
+        #[arg(long, value_delimiter = ',', default_value = "3,5,7,9,11,13")]
+        obstacles: Vec<usize>,
+        /// Episodes per obstacle count.
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// Evaluation seed; episode seeds derive from it, the count and the index.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Measures world steps per second on one thread, alone and with FAM.
+    BenchEnv {
+        /// Obstacle count.
+        #[arg(long, default_value_t = 7)]
+        obstacles: usize,
+        /// Seconds per measurement.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Runs one actor process of a run: steps its share of the environments
+    /// with the learner's weights and sends the transitions over shared memory.
+    Run {
+        /// The run id (the learner's `--run-id`): prefix of every service.
+        #[arg(long)]
+        run: String,
+        /// This actor's index, `0..actors`.
+        #[arg(long)]
+        actor_id: usize,
+        /// Actor processes in the run.
+        #[arg(long)]
+        actors: usize,
+        /// Seconds to wait for a learner that has not appeared yet.
+        #[arg(long, default_value_t = 30.0)]
+        startup_timeout: f64,
+        /// Claim another payload layout version (a test hook for the mismatch check).
+        #[arg(long, hide = true)]
+        layout_version: Option<u32>,
+    },
+    /// Runs one actor on this host for a learner on another (over Zenoh;
+    /// needs a build with `--features zenoh`): the learner hands it a slot,
+    /// the run id and the run's config.
+    Connect {
+        /// The learner's `--listen` endpoint, `tcp/ADDRESS:PORT`.
+        #[arg(long)]
+        connect: String,
+        /// Seconds to keep trying to join, and to wait for a learner gone
+        /// silent (its link may come back), before giving up.
+        #[arg(long, default_value_t = 60.0)]
+        learner_timeout: f64,
+    },
+    /// Removes what the dead processes of a run left in shared memory.
+    Cleanup {
+        /// The run id (launch.sh prints it).
+        #[arg(long)]
+        run: String,
+    },
+    /// Draws one episode as an SVG.
+    Render {
+        /// `apf`, or the path of a trained checkpoint.
+        #[arg(long)]
+        policy: String,
+        /// Obstacle count.
+        #[arg(long, default_value_t = 7)]
+        obstacles: usize,
+        /// Episode seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output SVG file.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn main() {
+    actor::log::main_of(|| run(Cli::parse()));
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    let config = match &cli.config {
+        Some(path) => Config::load(path)?,
+        None => Config::default(),
+    };
+    let config_name = cli.config.as_ref().map_or_else(
+        || "built-in SPEC defaults".to_string(),
+        |p| p.display().to_string(),
+    );
+    match cli.command {
+        Command::Fam { input } => {
+            let text = std::fs::read_to_string(&input)
+                .with_context(|| format!("cannot read {}", input.display()))?;
+            let scenes =
+                serde_json::from_str(&text).with_context(|| format!("{} is not JSON", input.display()))?;
+            let out = actor::tools::fam_io::annotate_scenes(&Fam::new(&config.fam), scenes)?;
+            let mut stdout = std::io::stdout().lock();
+            serde_json::to_writer(&mut stdout, &out)?;
+            writeln!(stdout)?;
+        }
+        Command::Eval {
+            policy,
+            obstacles,
+            episodes,
+            seed,
+            json,
+        } => {
+            for &n in &obstacles {
+                check_obstacle_count("--obstacles", n)?;
+            }
+            if episodes == 0 {
+                bail!("--episodes must be at least 1");
+            }
+            actor::say!("actor eval: policy {policy}, seed {seed}, config {config_name}");
+            let mut policy = load_policy(&policy, &config)?;
+            let bar = if json {
+                ProgressBar::hidden()
+            } else {
+                progress_bar((obstacles.len() * episodes) as u64)
+            };
+            let rows = evaluate(&config, policy.as_mut(), &obstacles, episodes, seed, || {
+                bar.inc(1)
+            })?;
+            bar.finish_and_clear();
+            if json {
+                let report = serde_json::json!({"policy": policy.name(), "rows": rows});
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print_table(&policy.name(), &rows);
+            }
+        }
+        Command::BenchEnv {
+            obstacles,
+            seconds,
+            json,
+        } => {
+            check_obstacle_count("--obstacles", obstacles)?;
+            if !seconds.is_finite() || seconds <= 0.0 {
+                bail!("--seconds must be positive");
+            }
+            let r = actor::tools::bench::bench_env(&config, obstacles, seconds)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{} obstacles, one thread: world {:.0} steps/s, world + graph + FAM {:.0} steps/s",
+                    r.obstacles, r.env_steps_per_s, r.env_fam_steps_per_s
+                );
+            }
+        }
+        Command::Run {
+            run,
+            actor_id,
+            actors,
+            startup_timeout,
+            layout_version,
+        } => {
+            actor::process::shm::check_run_id(&run)?;
+            let opts = actor::process::shm::ActorOptions {
+                run,
+                actor_id,
+                actors,
+                startup_timeout: std::time::Duration::from_secs_f64(startup_timeout.max(0.0)),
+                layout_version: layout_version.unwrap_or(shm_types::LAYOUT_VERSION),
+            };
+            actor::say!("actor run: config {config_name}");
+            let r = actor::process::shm::run_actor(&config, &opts);
+            actor::process::shm::in_actor(r, &opts)?;
+        }
+        Command::Connect {
+            connect,
+            learner_timeout,
+        } => connect_remote(connect, learner_timeout)?,
+        Command::Cleanup { run } => {
+            actor::process::shm::check_run_id(&run)?;
+            let removed = actor::process::transport::cleanup_run(&run)?;
+            actor::say!("actor cleanup: removed the resources of {removed} dead processes of run {run}");
+        }
+        Command::Render {
+            policy,
+            obstacles,
+            seed,
+            out,
+        } => {
+            check_obstacle_count("--obstacles", obstacles)?;
+            actor::say!("actor render: policy {policy}, seed {seed}, config {config_name}");
+            let mut config = config;
+            config.world.obstacles = obstacles;
+            let mut policy = load_policy(&policy, &config)?;
+            let (svg, outcome) = actor::tools::render::render_episode(&config, policy.as_mut(), seed)?;
+            std::fs::write(&out, svg).with_context(|| format!("cannot write {}", out.display()))?;
+            actor::say!(
+                "wrote {}: {:?} after {} steps, return {:.2}",
+                out.display(),
+                outcome.cause,
+                outcome.steps,
+                outcome.episode_return
+            );
+        }
+    }
+    Ok(())
+}
+
+/// `apf`, or a checkpoint file. A checkpoint acts in the world of the
+/// config given (`--config`, default the SPEC's), whatever it was trained in.
+fn load_policy(name: &str, config: &Config) -> anyhow::Result<Box<dyn Policy>> {
+    match name {
+        "apf" => Ok(Box::new(Apf::new(&config.apf, &config.world))),
+        path => {
+            let path = std::path::Path::new(path);
+            if !path.exists() {
+                bail!(
+                    "unknown policy `{}`: neither `apf` nor an existing checkpoint file",
+                    path.display()
+                );
+            }
+            let (policy, _trained_with) = NetworkPolicy::load(path)?;
+            Ok(Box::new(policy))
+        }
+    }
+}
+
+fn progress_bar(total: u64) -> ProgressBar {
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {elapsed} (eta {eta})")
+            .expect("a valid template"),
+    );
+    bar
+}
+
+fn print_table(policy: &str, rows: &[EvalRow]) {
+    println!("policy: {policy}");
+    println!(
+        "{:>9} {:>8} {:>8} {:>8} {:>9} {:>8} {:>10} {:>11}",
+        "obstacles", "episodes", "success", "reached", "collided", "timeout", "out-of-map", "mean return"
+    );
+    for r in rows {
+        println!(
+            "{:>9} {:>8} {:>7.1}% {:>7.1}% {:>8.1}% {:>7.1}% {:>9.1}% {:>11.2}",
+            r.obstacles,
+            r.episodes,
+            100.0 * r.success_rate,
+            100.0 * r.reached_rate,
+            100.0 * r.collision_rate,
+            100.0 * r.timeout_rate,
+            100.0 * r.out_of_map_rate,
+            r.mean_return
+        );
+    }
+}
+
+#[cfg(feature = "zenoh")]
+fn connect_remote(connect: String, learner_timeout: f64) -> anyhow::Result<()> {
+    let opts = actor::process::zenoh::RemoteOptions {
+        connect,
+        learner_timeout: std::time::Duration::from_secs_f64(learner_timeout.max(0.0)),
+    };
+    actor::process::zenoh::run_remote_actor(&opts)
+        .with_context(|| format!("remote actor via {}", opts.connect))?;
+    Ok(())
+}
+
+#[cfg(not(feature = "zenoh"))]
+fn connect_remote(_connect: String, _learner_timeout: f64) -> anyhow::Result<()> {
+    bail!(
+        "this actor is built without Zenoh: build it with `cargo build --release -p actor --features zenoh`"
+    )
+}

@@ -1,0 +1,141 @@
+//! A trained FAM-HGNN as a [`Policy`]: loaded from a checkpoint, acting
+//! deterministically with the Gaussian's mean (SPEC section 9).
+
+use std::path::Path;
+
+use anyhow::Context;
+use model::checkpoint::Checkpoint;
+use model::{ActorCritic, GraphBatch};
+use shm_types::NODE_FEATURES;
+
+use crate::policy::Policy;
+use crate::world::observation::GraphObservation;
+use model::config::{Config, ModelKind};
+
+/// A checkpointed network acting with its mean action.
+pub struct NetworkPolicy {
+    model: ActorCritic,
+    name: String,
+    nodes: Vec<f32>,
+    attention: Vec<f32>,
+}
+
+impl NetworkPolicy {
+    /// Loads the weights of a checkpoint; the model is rebuilt from the run
+    /// config the checkpoint carries. Returns the policy and that config.
+    pub fn load(path: &Path) -> anyhow::Result<(Self, Config)> {
+        let ckpt = Checkpoint::load(path)?;
+        let config_text = ckpt.metadata.get("config").with_context(|| {
+            format!(
+                "{} carries no run config: not a checkpoint of this project",
+                path.display()
+            )
+        })?;
+        let config = Config::from_toml(config_text)
+            .with_context(|| format!("the config inside {}", path.display()))?;
+        let model = ActorCritic::new(&config.model)?;
+        ckpt.load_params("", &model.params)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        model
+            .params
+            .check_finite()
+            .with_context(|| format!("{} is not a usable policy", path.display()))?;
+        let name = path
+            .file_name()
+            .map_or("network".into(), |n| n.to_string_lossy().into_owned());
+        Ok((Self::from_model(model, name), config))
+    }
+
+    /// Wraps a model.
+    pub fn from_model(model: ActorCritic, name: String) -> Self {
+        Self {
+            model,
+            name,
+            nodes: Vec::new(),
+            attention: Vec::new(),
+        }
+    }
+
+    /// The underlying model.
+    pub fn model(&self) -> &ActorCritic {
+        &self.model
+    }
+}
+
+impl Policy for NetworkPolicy {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+
+    fn act(&mut self, obs: &GraphObservation) -> anyhow::Result<[f32; 2]> {
+        let n = obs.n_nodes();
+        self.nodes.resize(n * NODE_FEATURES, 0.0);
+        self.attention.resize(n * n, 0.0);
+        obs.write_compact(&mut self.nodes, &mut self.attention);
+        let batch = GraphBatch::from_slices(&self.nodes, &self.attention, n)?;
+        let (means, _) = self.model.act(&batch)?;
+        Ok(means[0])
+    }
+
+    fn check_obstacles(&self, obstacles: usize) -> anyhow::Result<()> {
+        let m = self.model.config();
+        if m.kind == ModelKind::Mlp && obstacles != m.mlp_obstacles {
+            anyhow::bail!(
+                "{} is an MLP trained at {} obstacles: it takes no other count, got {obstacles}",
+                self.name,
+                m.mlp_obstacles
+            );
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::fam::Fam;
+    use crate::world::World;
+
+    #[test]
+    fn a_checkpoint_saved_and_loaded_gives_the_same_actions() {
+        let mut config = Config::default();
+        config.model.init_seed = 17;
+        let model = ActorCritic::new(&config.model).unwrap();
+        // Move the weights off their initial values, so that loading matters.
+        let flat: Vec<f32> = model
+            .params
+            .to_flat()
+            .unwrap()
+            .iter()
+            .map(|w| w * 1.3 + 0.01)
+            .collect();
+        model.params.set_flat(&flat).unwrap();
+        let mut ckpt = Checkpoint::default();
+        ckpt.add_params("", &model.params).unwrap();
+        ckpt.metadata.insert("config".into(), config.to_toml());
+        let dir = std::env::temp_dir().join(format!("netpolicy-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("p.safetensors");
+        ckpt.save(&path).unwrap();
+
+        let (mut loaded, loaded_config) = NetworkPolicy::load(&path).unwrap();
+        assert_eq!(loaded_config, config);
+        let mut original = NetworkPolicy::from_model(model, "original".into());
+        let fam = Fam::new(&config.fam);
+        for n in [3, 7, 12] {
+            let mut wc = config.world.clone();
+            wc.obstacles = n;
+            let mut world = World::new(&wc, &config.reward).unwrap();
+            world.reset(n as u64);
+            let mut obs = GraphObservation::default();
+            for _ in 0..50 {
+                obs.observe(&world, &fam);
+                let a = original.act(&obs).unwrap();
+                assert_eq!(a, loaded.act(&obs).unwrap());
+                world.step(a).unwrap();
+            }
+        }
+        std::fs::remove_dir_all(dir).unwrap();
+        assert!(NetworkPolicy::load(Path::new("/nonexistent.safetensors")).is_err());
+    }
+}

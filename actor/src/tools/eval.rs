@@ -1,0 +1,170 @@
+//! Evaluation over obstacle counts: the size-transfer table of SPEC section 9.
+
+use serde::Serialize;
+
+use crate::policy::Policy;
+use crate::world::fam::Fam;
+use crate::world::observation::GraphObservation;
+use crate::world::{EndCause, World};
+use model::config::Config;
+use model::seed;
+
+/// How one episode ended.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeOutcome {
+    /// Why it ended.
+    pub cause: EndCause,
+    /// Whether it ever collided.
+    pub collided: bool,
+    /// Undiscounted return.
+    pub episode_return: f32,
+    /// Steps taken.
+    pub steps: u32,
+}
+
+/// One row of the size-transfer table: rates are fractions of the episodes.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvalRow {
+    /// Obstacle count.
+    pub obstacles: usize,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Reached without ever colliding.
+    pub success_rate: f64,
+    /// Reached the target.
+    pub reached_rate: f64,
+    /// Collided at least once.
+    pub collision_rate: f64,
+    /// Ended by the step limit.
+    pub timeout_rate: f64,
+    /// Left the map.
+    pub out_of_map_rate: f64,
+    /// Mean undiscounted return.
+    pub mean_return: f64,
+}
+
+impl EvalRow {
+    /// Summarises a set of outcomes.
+    pub fn from_outcomes(obstacles: usize, outcomes: &[EpisodeOutcome]) -> Self {
+        let n = outcomes.len().max(1) as f64;
+        let rate = |f: &dyn Fn(&EpisodeOutcome) -> bool| outcomes.iter().filter(|o| f(o)).count() as f64 / n;
+        Self {
+            obstacles,
+            episodes: outcomes.len(),
+            success_rate: rate(&|o| o.cause == EndCause::Reached && !o.collided),
+            reached_rate: rate(&|o| o.cause == EndCause::Reached),
+            collision_rate: rate(&|o| o.collided),
+            timeout_rate: rate(&|o| o.cause == EndCause::Timeout),
+            out_of_map_rate: rate(&|o| o.cause == EndCause::OutOfMap),
+            mean_return: outcomes.iter().map(|o| o.episode_return as f64).sum::<f64>() / n,
+        }
+    }
+}
+
+/// The seed of episode `episode` at `obstacles` obstacles of an evaluation
+/// seeded with `base`.
+pub fn episode_seed(base: u64, obstacles: usize, episode: usize) -> u64 {
+    seed::derive(base, &[obstacles as u64, episode as u64])
+}
+
+/// Runs one episode of `world` from `seed` under `policy`, calling `on_step`
+/// with the observation each action was taken in.
+pub fn run_episode(
+    world: &mut World,
+    fam: &Fam,
+    policy: &mut dyn Policy,
+    seed: u64,
+    mut on_step: impl FnMut(&World, &GraphObservation),
+) -> anyhow::Result<EpisodeOutcome> {
+    world.reset(seed);
+    let mut obs = GraphObservation::default();
+    loop {
+        obs.observe(world, fam);
+        on_step(world, &obs);
+        let step = world.step(policy.act(&obs)?)?;
+        if let Some(cause) = step.info.cause {
+            return Ok(EpisodeOutcome {
+                cause,
+                collided: step.info.collided,
+                episode_return: world.episode_return(),
+                steps: world.steps(),
+            });
+        }
+    }
+}
+
+/// Evaluates `policy` for `episodes` episodes at each obstacle count,
+/// calling `progress` after each episode.
+pub fn evaluate(
+    config: &Config,
+    policy: &mut dyn Policy,
+    obstacle_counts: &[usize],
+    episodes: usize,
+    base_seed: u64,
+    mut progress: impl FnMut(),
+) -> anyhow::Result<Vec<EvalRow>> {
+    let fam = Fam::new(&config.fam);
+    let mut rows = Vec::with_capacity(obstacle_counts.len());
+    for &n in obstacle_counts {
+        policy.check_obstacles(n)?;
+    }
+    for &n in obstacle_counts {
+        let mut world_cfg = config.world.clone();
+        world_cfg.obstacles = n;
+        let mut world = World::new(&world_cfg, &config.reward)?;
+        let outcomes: Vec<EpisodeOutcome> = (0..episodes)
+            .map(|e| {
+                let outcome = run_episode(&mut world, &fam, policy, episode_seed(base_seed, n, e), |_, _| {});
+                progress();
+                outcome
+            })
+            .collect::<anyhow::Result<_>>()?;
+        rows.push(EvalRow::from_outcomes(n, &outcomes));
+    }
+    Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::apf::Apf;
+
+    #[test]
+    fn the_end_rates_partition_the_episodes() {
+        let c = Config::default();
+        let mut apf = Apf::new(&c.apf, &c.world);
+        let rows = evaluate(&c, &mut apf, &[3, 9], 10, 11, || {}).unwrap();
+        for r in &rows {
+            assert_eq!(r.episodes, 10);
+            assert!((r.reached_rate + r.timeout_rate + r.out_of_map_rate - 1.0).abs() < 1e-12);
+            assert!(r.success_rate <= r.reached_rate);
+            assert!(r.success_rate + r.collision_rate >= r.reached_rate - 1e-12);
+        }
+        assert_eq!(rows, evaluate(&c, &mut apf, &[3, 9], 10, 11, || {}).unwrap());
+    }
+
+    #[test]
+    fn outcomes_summarise_by_cause() {
+        let o = |cause, collided, ret| EpisodeOutcome {
+            cause,
+            collided,
+            episode_return: ret,
+            steps: 1,
+        };
+        let row = EvalRow::from_outcomes(
+            5,
+            &[
+                o(EndCause::Reached, false, 60.0),
+                o(EndCause::Reached, true, 40.0),
+                o(EndCause::Timeout, true, -5.0),
+                o(EndCause::OutOfMap, false, -15.0),
+            ],
+        );
+        assert_eq!(row.success_rate, 0.25);
+        assert_eq!(row.reached_rate, 0.5);
+        assert_eq!(row.collision_rate, 0.5);
+        assert_eq!(row.timeout_rate, 0.25);
+        assert_eq!(row.out_of_map_rate, 0.25);
+        assert_eq!(row.mean_return, 20.0);
+    }
+}

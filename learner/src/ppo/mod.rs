@@ -1,0 +1,11 @@
+//! PPO with Stable-Baselines3 semantics (SPEC section 8): the
+//! [`rollout::RolloutBuffer`] of one iteration and its minibatches, [`gae`],
+//! the [`loss`], [`adam`], and the [`update`] that runs the epochs.
+
+pub mod adam;
+pub mod gae;
+pub mod loss;
+pub mod rollout;
+pub mod update;
+
+pub use update::{learning_rate, minibatch_step, update, MinibatchStep, NonFinite, UpdateStats, UpdateTimes};

@@ -1,0 +1,544 @@
+//! `learner bench-report`: turns the measurements `scripts/bench.sh` leaves
+//! in a folder into `BENCHMARKS.md` with its plots. Nothing here measures;
+//! every figure comes from a file of that folder.
+//!
+//! The folder holds `commands.tsv` (`key<TAB>command` per measurement, and
+//! `mode`), `env.jsonl` (`actor bench-env --json`, one line per run),
+//! `update.jsonl` (`learner bench-update --json`), `transport.json`,
+//! `collect.json` and `e2e/` (a `scripts/launch.sh` run directory, with
+//! `e2e.json`: its wall seconds and actor count).
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::Context;
+use plotters::prelude::*;
+use serde_json::Value;
+
+use crate::report::plot::PALETTE;
+use crate::stats::median;
+use crate::train::metrics::MetricsTable;
+
+/// Writes `out` (markdown) and its plots into `plots` from the folder `dir`;
+/// `notes` (markdown, optional) is included as the section on what was tried.
+pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) -> anyhow::Result<()> {
+    std::fs::create_dir_all(plots)?;
+    super::plot::register_plot_font()?;
+    let commands = read_commands(&dir.join("commands.tsv"))?;
+    let cmd = |key: &str| {
+        commands
+            .get(key)
+            .cloned()
+            .unwrap_or_else(|| "(not recorded)".into())
+    };
+    let rel = |p: &Path| -> String {
+        let base = out.parent().unwrap_or(Path::new("."));
+        p.strip_prefix(base).unwrap_or(p).display().to_string()
+    };
+    let mut md = String::new();
+    let mode = cmd("mode");
+    writeln!(md, "# Benchmarks\n")?;
+    writeln!(
+        md,
+        "Every figure below was measured by `scripts/bench.sh{}` on this machine: {}. \
+         Rerun it to regenerate this file and its plots (`--quick` for a short check). \
+         Timings on a shared virtual machine are noisy: the world and update figures are medians of \
+         repeated runs, the rest single runs.\n",
+        if mode == "quick" { " --quick" } else { "" },
+        machine()
+    )?;
+    if mode == "quick" {
+        writeln!(
+            md,
+            "**This is a quick run**: short measurements, for checking the script, not for quoting.\n"
+        )?;
+    }
+
+    // 1. The world.
+    writeln!(md, "## 1. The world, one core\n\nCommand: `{}`\n", cmd("env"))?;
+    writeln!(
+        md,
+        "| obstacles | world steps/s | world + graph + FAM steps/s | FAM's share of a step |"
+    )?;
+    writeln!(md, "|---:|---:|---:|---:|")?;
+    let env = read_jsonl(&dir.join("env.jsonl"))?;
+    let mut by_obstacles: BTreeMap<u64, (Vec<f64>, Vec<f64>)> = BTreeMap::new();
+    for row in &env {
+        let e = by_obstacles.entry(num(row, "obstacles")? as u64).or_default();
+        e.0.push(num(row, "env_steps_per_s")?);
+        e.1.push(num(row, "env_fam_steps_per_s")?);
+    }
+    for (k, (world, fam)) in &by_obstacles {
+        let (w, f) = (median(world), median(fam));
+        writeln!(
+            md,
+            "| {k} | {} | {} | {:.0}% |",
+            thousands(w),
+            thousands(f),
+            100.0 * (1.0 - f / w)
+        )?;
+    }
+    writeln!(
+        md,
+        "\n(medians of {} runs each)\n",
+        by_obstacles.values().map(|v| v.0.len()).min().unwrap_or(0)
+    )?;
+
+    // 2. Transport latency.
+    let t: Value = read_json(&dir.join("transport.json"))?;
+    writeln!(
+        md,
+        "## 2. Transport latency, one way\n\nCommands: `{}`; `{}`\n",
+        cmd("transport"),
+        cmd("transport_one_core")
+    )?;
+    writeln!(
+        md,
+        "A chunk is a full `TrajectoryChunk` ({} bytes, 256 transitions), timed from the actor's `send` to the \
+         learner holding it after its WaitSet woke up; the weights ({} bytes of parameters) from the learner's \
+         `send` to each of {} actors holding them. Each message is acknowledged before the next goes out. The \
+         socket baseline serialises the same payload (its bytes, the cheapest serialisation), writes it \
+         through a Unix-domain socket and deserialises it into the struct on arrival. Microseconds:\n",
+        num(&t, "chunk_bytes")?,
+        num(&t, "weights_bytes")?,
+        num(&t, "actors")?
+    )?;
+    writeln!(
+        md,
+        "| message | transport | placement | p50 | p90 | p99 | p99.9 | max | messages |"
+    )?;
+    writeln!(md, "|---|---|---|---:|---:|---:|---:|---:|---:|")?;
+    let one_core: Option<Value> = read_json(&dir.join("transport-one-core.json")).ok();
+    let placements: Vec<(&str, &Value)> = std::iter::once(("unpinned", &t))
+        .chain(one_core.as_ref().map(|v| ("one core", v)))
+        .collect();
+    let mut series = Vec::new();
+    for (placement, t) in &placements {
+        for what in ["chunk", "weights"] {
+            for (via, label) in [("iceoryx2", "iceoryx2"), ("uds", "Unix socket")] {
+                let p = &t[what][via];
+                let q: Vec<f64> = ["p50_us", "p90_us", "p99_us", "p999_us", "max_us"]
+                    .iter()
+                    .map(|k| num(p, k))
+                    .collect::<anyhow::Result<_>>()?;
+                writeln!(
+                    md,
+                    "| {what} | {label} | {placement} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} |",
+                    q[0],
+                    q[1],
+                    q[2],
+                    q[3],
+                    q[4],
+                    num(p, "count")?
+                )?;
+                series.push((format!("{what}, {label}, {placement}"), q));
+            }
+        }
+    }
+    writeln!(md)?;
+    for (placement, t) in &placements {
+        for what in ["chunk", "weights"] {
+            let ratio = |k: &str| -> anyhow::Result<f64> {
+                Ok(num(&t[what]["uds"], k)? / num(&t[what]["iceoryx2"], k)?)
+            };
+            writeln!(
+                md,
+                "- {what}, {placement}: the socket takes {:.1}x iceoryx2's time at the median, {:.1}x at p99.",
+                ratio("p50_us")?,
+                ratio("p99_us")?
+            )?;
+        }
+    }
+    writeln!(
+        md,
+        "\nUnpinned, the sender and the receiver usually run on different cores, and a wake-up across cores \
+         costs tens of microseconds on this virtual machine (`../shared/notes/iceoryx2.md`), for both \
+         transports alike. On one core (`taskset -c 0`) the wake-up is cheap and what remains is the transport \
+         itself: for the 450 KB chunk, the socket's copies against iceoryx2 handing over an offset. The \
+         weights travel the socket small ({} bytes: only the valid parameters), so there the two are close.",
+        num(&t, "weights_bytes")?
+    )?;
+    let latency_png = plots.join("latency.png");
+    plot_latency(&latency_png, &series)?;
+    writeln!(md, "\n![latency percentiles]({})\n", rel(&latency_png))?;
+
+    // 2b. Zenoh: a remote actor's chunk.
+    if let Ok(z) = read_json::<Value>(&dir.join("zenoh.json")) {
+        write_zenoh(&mut md, &z, &t, &cmd("zenoh"))?;
+    }
+
+    // 3. Collection throughput.
+    let points: Vec<Value> = read_json::<Value>(&dir.join("collect.json"))?
+        .as_array()
+        .context("collect.json is no array")?
+        .clone();
+    writeln!(
+        md,
+        "## 3. Collection throughput against actor processes\n\nCommand: `{}`\n\n\
+         Real `actor run` processes (each steps its environments, one batched forward pass of the policy per \
+         step, FAM, chunks written in place); the learner only receives and republishes the weights after each \
+         iteration, so the actors' wait for weights is included.\n",
+        cmd("collect")
+    )?;
+    writeln!(
+        md,
+        "| actors | envs per actor | transitions/s | chunk p50 (us) | actor wait per iteration (s) |"
+    )?;
+    writeln!(md, "|---:|---:|---:|---:|---:|")?;
+    let mut curves: BTreeMap<u64, Vec<(f64, f64)>> = BTreeMap::new();
+    for p in &points {
+        let (a, e, r) = (
+            num(p, "actors")?,
+            num(p, "envs_per_actor")?,
+            num(p, "transitions_per_s")?,
+        );
+        writeln!(
+            md,
+            "| {a} | {e} | {} | {:.0} | {:.3} |",
+            thousands(r),
+            num(p, "chunk_p50_us")?,
+            num(p, "actor_wait_s")?
+        )?;
+        curves.entry(e as u64).or_default().push((a, r));
+    }
+    for (e, c) in &curves {
+        let at = |n: f64| c.iter().find(|(a, _)| *a == n).map(|p| p.1);
+        if let (Some(one), Some(two)) = (at(1.0), at(2.0)) {
+            writeln!(
+                md,
+                "\n{e} environments per actor: 2 actors give {:.2}x the transitions/s of 1.",
+                two / one
+            )?;
+        }
+    }
+    let scaling_png = plots.join("scaling.png");
+    plot_scaling(&scaling_png, &curves)?;
+    writeln!(md, "\n![collection scaling]({})\n", rel(&scaling_png))?;
+
+    // 4. The learner.
+    let updates = read_jsonl(&dir.join("update.jsonl"))?;
+    let med = |k: &str| -> anyhow::Result<f64> {
+        Ok(median(
+            &updates
+                .iter()
+                .map(|u| num(u, k))
+                .collect::<anyhow::Result<Vec<_>>>()?,
+        ))
+    };
+    writeln!(md, "## 4. The learner\n\nCommand: `{}`\n", cmd("update"))?;
+    writeln!(
+        md,
+        "One PPO minibatch step (2048 graphs of 9 nodes: forward, loss, backward, gradient clip, Adam): \
+         **{:.2} ms** (median of {} runs). Actor-side forward pass: {:.0} us for 1 graph, {:.0} us for 16, \
+         {:.0} us for 64.\n",
+        med("update_ms")?,
+        updates.len(),
+        med("infer_us_b1")?,
+        med("infer_us_b16")?,
+        med("infer_us_b64")?
+    )?;
+    let e2e_dir = dir.join("e2e");
+    let m = MetricsTable::read(&e2e_dir.join("metrics.csv"))?;
+    let e2e: Value = read_json(&dir.join("e2e.json"))?;
+    let mean = |k: &str| -> anyhow::Result<f64> {
+        let v = m.column(k)?;
+        Ok(v.iter().sum::<f64>() / v.len().max(1) as f64)
+    };
+    let (collect, update) = (mean("collect_s")?, mean("update_s")?);
+    let iteration = collect + update;
+    let parts = [
+        ("weights publish (write + send + notify)", mean("publish_s")?),
+        (
+            "waiting for the actors' chunks (and copying them into the batch)",
+            collect - mean("publish_s")?,
+        ),
+        (
+            "minibatch gathering (graphs and columns into tensors)",
+            mean("batch_s")?,
+        ),
+        ("forward pass and loss", mean("forward_s")?),
+        ("backward pass", mean("backward_s")?),
+        (
+            "optimiser (gradients flattened, clipped, Adam, written back)",
+            mean("optimizer_s")?,
+        ),
+        (
+            "the rest (GAE, permutations)",
+            update - mean("batch_s")? - mean("forward_s")? - mean("backward_s")? - mean("optimizer_s")?,
+        ),
+    ];
+    writeln!(
+        md,
+        "A whole iteration of `configs/paper.toml` ({} transitions; {:.0} minibatches per iteration on \
+         average, the KL stop permitting), mean over the {} iterations of section 5:\n",
+        thousands(m.column("transitions")?.first().copied().unwrap_or(f64::NAN)),
+        mean("minibatches")?,
+        m.rows.len()
+    )?;
+    writeln!(md, "| part | seconds | share |")?;
+    writeln!(md, "|---|---:|---:|")?;
+    for (name, s) in parts {
+        writeln!(md, "| {name} | {s:.3} | {:.1}% |", 100.0 * s / iteration)?;
+    }
+    writeln!(md, "| **iteration** | **{iteration:.3}** | 100% |\n")?;
+
+    // 5. End to end.
+    let wall = num(&e2e, "seconds")?;
+    let transitions = m.column("transitions")?.last().copied().unwrap_or(0.0);
+    writeln!(md, "## 5. End to end\n\nCommand: `{}`\n", cmd("e2e"))?;
+    writeln!(
+        md,
+        "{} iterations with {} actor processes: {} transitions in {:.1} s of wall time including start-up \
+         ({} transitions/s; {} transitions/s over the iterations alone). Per iteration, the actors waited \
+         {:.1}% of the time for weights (they are idle while the learner updates: PPO is synchronous), and the \
+         learner {:.1}% for data.\n",
+        m.rows.len(),
+        num(&e2e, "actors")?,
+        thousands(transitions),
+        wall,
+        thousands(transitions / wall),
+        thousands(mean("transitions_per_s")?),
+        100.0 * mean("actor_wait_s")? / iteration,
+        100.0 * (collect - mean("publish_s")?) / iteration
+    )?;
+    writeln!(
+        md,
+        "Chunk latency inside the run (learner side, every chunk): median {:.0} us, p99 {:.0} us (means over \
+         iterations).\n",
+        mean("chunk_p50_us")?,
+        mean("chunk_p99_us")?
+    )?;
+
+    if let Some(notes) = notes {
+        let text =
+            std::fs::read_to_string(notes).with_context(|| format!("cannot read {}", notes.display()))?;
+        writeln!(md, "{}", text.trim_end())?;
+    }
+    std::fs::write(out, md).with_context(|| format!("cannot write {}", out.display()))?;
+    Ok(())
+}
+
+/// The Zenoh subsection: a remote actor's chunk beside the local transports.
+fn write_zenoh(md: &mut String, z: &Value, local: &Value, command: &str) -> anyhow::Result<()> {
+    writeln!(
+        md,
+        "### 2b. A remote actor's chunk over Zenoh\n\nCommand: `{command}`\n\n\
+         The same full chunk ({} bytes) from a remote actor to the learner the way a run sends it (its byte \
+         view, `put` with blocking congestion control, decoded and layout-checked on arrival), over {}. One at \
+         a time (acknowledged before the next, as above) for the latency; back to back for the throughput. \
+         Beside it the unpinned local figures of the table above; their rate is one message at a time \
+         (1 / mean latency), the only way they were measured.\n",
+        num(z, "chunk_bytes")?,
+        z["link"].as_str().unwrap_or("?")
+    )?;
+    writeln!(
+        md,
+        "| transport | p50 (us) | p90 | p99 | p99.9 | max | one at a time (chunks/s) | back to back (chunks/s) | back to back (MB/s) |"
+    )?;
+    writeln!(md, "|---|---:|---:|---:|---:|---:|---:|---:|---:|")?;
+    let rows = [
+        ("iceoryx2 (this host)", &local["chunk"]["iceoryx2"], None),
+        ("Unix socket (this host)", &local["chunk"]["uds"], None),
+        ("Zenoh (TCP, across the link)", &z["latency"], Some(z)),
+    ];
+    for (label, p, stream) in rows {
+        let mean = num(p, "mean_us")?;
+        let (cps, mbps) = match stream {
+            Some(z) => (thousands(num(z, "chunks_per_s")?), thousands(num(z, "mb_per_s")?)),
+            None => ("-".to_string(), "-".to_string()),
+        };
+        writeln!(
+            md,
+            "| {label} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} | {cps} | {mbps} |",
+            num(p, "p50_us")?,
+            num(p, "p90_us")?,
+            num(p, "p99_us")?,
+            num(p, "p999_us")?,
+            num(p, "max_us")?,
+            thousands(1e6 / mean.max(1e-9))
+        )?;
+    }
+    writeln!(
+        md,
+        "\nAn environment sends a chunk every 256 steps: one actor of 4 environments collecting at full speed \
+         sends a few hundred chunks per second (section 3), so the back-to-back rate bounds how many such remote \
+         actors one link can feed, and the remote median stays well below the time between two chunks.\n"
+    )?;
+    Ok(())
+}
+
+fn read_commands(path: &Path) -> anyhow::Result<BTreeMap<String, String>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    Ok(text
+        .lines()
+        .filter_map(|l| l.split_once('\t'))
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect())
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{} is no valid JSON", path.display()))
+}
+
+fn read_jsonl(path: &Path) -> anyhow::Result<Vec<Value>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            serde_json::from_str(l).with_context(|| format!("a line of {} is no valid JSON", path.display()))
+        })
+        .collect()
+}
+
+fn num(v: &Value, key: &str) -> anyhow::Result<f64> {
+    v.get(key)
+        .and_then(Value::as_f64)
+        .with_context(|| format!("no number `{key}` in {v}"))
+}
+
+/// `1234567.8` as `1,234,568`.
+pub(crate) fn thousands(x: f64) -> String {
+    if !x.is_finite() {
+        return "n/a".into();
+    }
+    let digits = format!("{:.0}", x.abs());
+    let mut out = String::new();
+    for (i, c) in digits.chars().enumerate() {
+        if i > 0 && (digits.len() - i) % 3 == 0 {
+            out.push(',');
+        }
+        out.push(c);
+    }
+    if x < 0.0 {
+        out.insert(0, '-');
+    }
+    out
+}
+
+/// The CPU model and the core count, as `/proc/cpuinfo` and the scheduler say.
+pub(crate) fn machine() -> String {
+    let model = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!("{cores} cores of an {model}")
+}
+
+fn plot_latency(out: &Path, series: &[(String, Vec<f64>)]) -> anyhow::Result<()> {
+    let root = BitMapBackend::new(out, (820, 480)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let hi = series
+        .iter()
+        .flat_map(|s| s.1.iter().copied())
+        .fold(1.0, f64::max)
+        * 2.0;
+    let lo = series
+        .iter()
+        .flat_map(|s| s.1.iter().copied())
+        .fold(f64::MAX, f64::min)
+        .max(0.1)
+        / 2.0;
+    let labels = ["p50", "p90", "p99", "p99.9", "max"];
+    let mut chart = ChartBuilder::on(&root)
+        .caption("one-way latency (us, log scale)", ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(60)
+        .build_cartesian_2d(-0.2f64..4.2f64, (lo..hi).log_scale())?;
+    chart
+        .configure_mesh()
+        .x_labels(5)
+        .x_label_formatter(&|x| {
+            labels
+                .get(x.round() as usize)
+                .map_or(String::new(), |s| s.to_string())
+        })
+        .y_desc("microseconds")
+        .label_style(("sans-serif", 13))
+        .draw()?;
+    for (k, (name, q)) in series.iter().enumerate() {
+        let color = PALETTE[k % PALETTE.len()];
+        let pts: Vec<(f64, f64)> = q
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| (i as f64, v.max(lo)))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
+        chart.draw_series(pts.into_iter().map(|p| Circle::new(p, 3, color.filled())))?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .position(SeriesLabelPosition::UpperLeft)
+        .draw()?;
+    root.present()
+        .with_context(|| format!("cannot write {}", out.display()))?;
+    Ok(())
+}
+
+fn plot_scaling(out: &Path, curves: &BTreeMap<u64, Vec<(f64, f64)>>) -> anyhow::Result<()> {
+    let root = BitMapBackend::new(out, (820, 480)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let x_max = curves.values().flatten().map(|p| p.0).fold(1.0, f64::max);
+    let y_max = curves.values().flatten().map(|p| p.1).fold(1.0, f64::max) * 1.15;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("collection throughput, all actors together", ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0.5f64..x_max + 0.5, 0f64..y_max)?;
+    chart
+        .configure_mesh()
+        .x_desc("actor processes")
+        .y_desc("transitions/s")
+        .x_labels(x_max as usize + 1)
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .label_style(("sans-serif", 13))
+        .draw()?;
+    for (k, (envs, pts)) in curves.iter().enumerate() {
+        let color = PALETTE[k % PALETTE.len()];
+        let mut pts = pts.clone();
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        chart
+            .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
+            .label(format!("{envs} environments per actor"))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
+        chart.draw_series(pts.into_iter().map(|p| Circle::new(p, 3, color.filled())))?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()?;
+    root.present()
+        .with_context(|| format!("cannot write {}", out.display()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn thousands_groups_digits() {
+        assert_eq!(thousands(1234567.8), "1,234,568");
+        assert_eq!(thousands(999.0), "999");
+        assert_eq!(thousands(-1000.0), "-1,000");
+        assert_eq!(thousands(f64::NAN), "n/a");
+    }
+}

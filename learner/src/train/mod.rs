@@ -1,0 +1,12 @@
+//! A run: the training loop ([`run`]), its checkpoints and exact resume
+//! ([`checkpoint`]), `metrics.csv` ([`metrics`]), and the validation that
+//! keeps the best checkpoint ([`validation`]).
+
+pub mod checkpoint;
+pub mod metrics;
+pub mod row_log;
+pub mod run;
+pub mod validation;
+
+pub use checkpoint::{latest_checkpoint, numbered_checkpoint, CHECKPOINT_FORMAT};
+pub use run::{train, RunOptions, EPISODE_WINDOW};

@@ -1,0 +1,229 @@
+//! The training loop: collect, estimate advantages, update, report, checkpoint.
+//!
+//! A run directory holds everything of a run:
+//! - `config.toml`: the resolved config (every value, defaults included);
+//! - `metrics.csv`: one row per iteration;
+//! - `train.log`: the seed and config at the start, then one line per iteration;
+//! - `checkpoints/latest.safetensors` (and `iter-NNNNN.safetensors` every
+//!   `run.checkpoint_every` iterations): weights, Adam's moments, and the
+//!   trainer's state (iteration, RNG, the environments mid-episode), so that
+//!   `--resume` continues exactly where the checkpoint left off;
+//! - with `[validation]` on, `validation.csv` and `checkpoints/best.safetensors`
+//!   (see [`super::validation`]).
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use indicatif::{ProgressBar, ProgressStyle};
+use model::config::Config;
+
+use super::checkpoint::{copy_into_place, latest_checkpoint, numbered_checkpoint, staging, Run};
+use super::metrics::{IterationMetrics, MetricsFile};
+use super::validation::{best_checkpoint, Validator};
+use crate::ppo;
+use crate::ppo::rollout::{explained_variance, RolloutBuffer};
+use crate::source::TransitionSource;
+
+/// Episodes in the moving window of the reported return and success rate.
+pub const EPISODE_WINDOW: usize = 100;
+
+/// Where a run lives and how far it should go this time.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The run directory.
+    pub run_dir: PathBuf,
+    /// Continue from the run directory's latest checkpoint.
+    pub resume: bool,
+    /// Stop after this iteration even if the config asks for more (a budget;
+    /// `--resume` goes on from there).
+    pub stop_after: Option<usize>,
+    /// Show a progress bar.
+    pub progress: bool,
+}
+
+/// Trains `config` with transitions from `source`, in `opts.run_dir`.
+pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptions) -> anyhow::Result<()> {
+    let dir = &opts.run_dir;
+    std::fs::create_dir_all(dir.join("checkpoints"))
+        .with_context(|| format!("cannot create {}", dir.display()))?;
+    let config_path = dir.join("config.toml");
+    let mut run = if opts.resume {
+        let saved =
+            Config::load(&config_path).with_context(|| format!("cannot resume from {}", dir.display()))?;
+        if saved != *config {
+            bail!(
+                "{} holds another config than the one given; resume with the run's own config",
+                config_path.display()
+            );
+        }
+        Run::load(&latest_checkpoint(dir), config, source)?
+    } else {
+        if latest_checkpoint(dir).exists() {
+            bail!(
+                "{} already holds a run: pass --resume to continue it, or choose another --run-dir",
+                dir.display()
+            );
+        }
+        std::fs::write(&config_path, config.to_toml())?;
+        Run::fresh(config, source)?
+    };
+    let mut metrics = MetricsFile::open(&dir.join("metrics.csv"), run.state.iteration)?;
+    let mut validator = Validator::open(config, dir, run.state.iteration)?;
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("train.log"))?;
+    let header = format!(
+        "{} run: seed {}, from iteration {}, config {}\n{}",
+        if opts.resume { "resumed" } else { "new" },
+        config.run.seed,
+        run.state.iteration,
+        config_path.display(),
+        config.to_toml()
+    );
+    log.write_all(header.as_bytes())?;
+    actor::say!(
+        "learner: run {} (seed {}), from iteration {}",
+        dir.display(),
+        config.run.seed,
+        run.state.iteration
+    );
+
+    let total = config.ppo.iterations;
+    let last = opts.stop_after.map_or(total, |s| s.min(total));
+    let bar = if opts.progress {
+        ProgressBar::new(total as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} it  {msg}  [{elapsed} < {eta}]")
+            .expect("a valid template"),
+    );
+    bar.set_position(run.state.iteration as u64);
+
+    let n_nodes = config.world.max_obstacles() + 2;
+    let mut buffer = RolloutBuffer::new(config.ppo.n_envs, config.ppo.n_steps, n_nodes);
+    while run.state.iteration < last {
+        let started = Instant::now();
+        let collected = source.collect(&run.model, run.state.iteration as u64, &mut buffer)?;
+        let update_start = Instant::now();
+        let (adv, returns) = buffer.advantages_and_returns(config.ppo.gamma, config.ppo.gae_lambda);
+        run.adam.lr = ppo::learning_rate(&config.ppo, run.state.iteration);
+        let stats = ppo::update(
+            &run.model,
+            &mut run.adam,
+            &buffer,
+            &adv,
+            &returns,
+            &config.ppo,
+            &mut run.state.rng,
+        )?;
+        let update_seconds = update_start.elapsed().as_secs_f64();
+
+        let s = &mut run.state;
+        s.iteration += 1;
+        let active = buffer.active_indices();
+        s.transitions += active.len() as u64;
+        s.episodes += collected.episodes.len() as u64;
+        for e in collected.episodes {
+            s.window.push_back(e);
+            if s.window.len() > EPISODE_WINDOW {
+                s.window.pop_front();
+            }
+        }
+        let seconds = started.elapsed().as_secs_f64();
+        s.wall_seconds += seconds;
+        let row = IterationMetrics::new(
+            s.iteration,
+            s.transitions,
+            s.episodes,
+            &s.window,
+            &stats,
+            explained_variance(
+                &active.iter().map(|&i| buffer.values[i]).collect::<Vec<_>>(),
+                &active.iter().map(|&i| returns[i]).collect::<Vec<_>>(),
+            ),
+            collected.seconds,
+            update_seconds,
+            active.len() as f64 / seconds,
+            s.wall_seconds,
+            collected.transport.clone(),
+        );
+        metrics.append(&row)?;
+        writeln!(log, "{}", row.summary())?;
+        bar.set_position(s.iteration as u64);
+        bar.set_message(format!(
+            "{:.0} tr/s  return {:.1}  success {:.0}%",
+            row.transitions_per_s,
+            row.mean_return,
+            100.0 * row.success_rate
+        ));
+        if !opts.progress {
+            actor::say!("{}", row.summary());
+        }
+        if collected.stale_dropped > 0 || !collected.missing_envs.is_empty() {
+            let note = format!(
+                "iteration {}: dropped {} stale chunks; environments without transitions: {:?}",
+                row.iteration, collected.stale_dropped, collected.missing_envs
+            );
+            writeln!(log, "{note}")?;
+            actor::say!("{note}");
+        }
+
+        let iteration = run.state.iteration;
+        // This iteration's checkpoint once serialised (as the new best), so
+        // that the numbered one below is a copy of it, not a second encoding.
+        let mut saved_best = false;
+        // Before the checkpoint: a checkpoint after iteration k implies that
+        // its validation is in validation.csv (a resume redoes both otherwise).
+        if let Some(v) = validator.as_mut().filter(|v| v.is_due(iteration, total)) {
+            let started = Instant::now();
+            let done = v.validate(&run.model, iteration, run.state.transitions)?;
+            if done.is_best {
+                let best = best_checkpoint(dir);
+                run.save(&staging(&best), source)?;
+                std::fs::rename(staging(&best), &best)?;
+                saved_best = true;
+            }
+            let note = format!(
+                "validation after iteration {iteration}: success {:.0}%, return {:.1} at {} obstacles, {} episodes{} ({:.1} s)",
+                100.0 * done.row.success_rate,
+                done.row.mean_return,
+                done.row.obstacles,
+                done.row.episodes,
+                if done.is_best {
+                    ", the best so far: checkpoints/best.safetensors".to_string()
+                } else {
+                    format!(
+                        "; best {:.0}% after iteration {}",
+                        100.0 * done.best.success_rate,
+                        done.best.iteration
+                    )
+                },
+                started.elapsed().as_secs_f64()
+            );
+            writeln!(log, "{note}")?;
+            if opts.progress {
+                bar.println(&note);
+            } else {
+                actor::say!("{note}");
+            }
+        }
+        if iteration % config.run.checkpoint_every == 0 || iteration == last {
+            let numbered = numbered_checkpoint(dir, iteration);
+            if saved_best {
+                std::fs::copy(best_checkpoint(dir), &numbered)?;
+            } else {
+                run.save(&numbered, source)?;
+            }
+            copy_into_place(&numbered, &latest_checkpoint(dir))?;
+        }
+    }
+    bar.finish();
+    source.finish()?;
+    writeln!(log, "stopped after iteration {} of {total}", run.state.iteration)?;
+    Ok(())
+}

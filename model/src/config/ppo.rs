@@ -1,0 +1,120 @@
+//! `[ppo]`: PPO with Stable-Baselines3 semantics (SPEC section 8).
+
+use super::checks::{at_least_one, invalid, non_negative, positive, unit_interval};
+use super::ConfigError;
+use serde::{Deserialize, Serialize};
+
+/// PPO with Stable-Baselines3 semantics (SPEC section 8, paper Table 4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Environments collected in parallel.
+    pub n_envs: usize,
+    /// Steps per environment per iteration.
+    pub n_steps: usize,
+    /// Transitions per minibatch.
+    pub minibatch_size: usize,
+    /// Passes over the iteration's transitions, at most.
+    pub epochs: usize,
+    /// Target KL; the epochs stop once approx KL exceeds `kl_stop_factor * target_kl`.
+    pub target_kl: f32,
+    /// Factor on `target_kl` for the early stop (SB3: 1.5).
+    pub kl_stop_factor: f32,
+    /// Adam learning rate.
+    pub learning_rate: f32,
+    /// Anneal the learning rate linearly to 0 over the iterations (CleanRL's
+    /// `anneal_lr`; not the paper's: SB3's default, a constant rate).
+    pub anneal_lr: bool,
+    /// Adam epsilon.
+    pub adam_eps: f32,
+    /// Discount.
+    pub gamma: f32,
+    /// GAE lambda.
+    pub gae_lambda: f32,
+    /// Clip range of the probability ratio.
+    pub clip_range: f32,
+    /// Value-loss coefficient.
+    pub vf_coef: f32,
+    /// Entropy coefficient.
+    pub ent_coef: f32,
+    /// Action-bound loss coefficient (not the paper's: 0). Adds
+    /// `bound_coef * mean(sum_k relu(|mean_k| - 1)^2)`, rl_games' bounds
+    /// loss, which keeps the Gaussian's mean inside the action bounds where
+    /// the deterministic policy (the mean, clipped) acts like the trained one.
+    pub bound_coef: f32,
+    /// Steps one Gaussian noise draw is held for in the rollout (not the
+    /// paper's: 1, a fresh draw every step). At 240 Hz independent noise
+    /// averages out within a few steps; held noise moves the trajectory, as
+    /// SB3's gSDE with `sde_sample_freq` does. Each step's log-prob is still
+    /// that of its own Gaussian, and a new episode draws afresh.
+    pub noise_repeat: usize,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f32,
+    /// Iterations of collect-then-update.
+    pub iterations: usize,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            n_envs: 4,
+            n_steps: 20480,
+            minibatch_size: 2048,
+            epochs: 40,
+            target_kl: 0.005,
+            kl_stop_factor: 1.5,
+            learning_rate: 3e-4,
+            anneal_lr: false,
+            adam_eps: 1e-5,
+            gamma: 0.99,
+            gae_lambda: 0.97,
+            clip_range: 0.2,
+            vf_coef: 0.5,
+            ent_coef: 0.0,
+            bound_coef: 0.0,
+            noise_repeat: 1,
+            max_grad_norm: 0.5,
+            iterations: 300,
+        }
+    }
+}
+
+impl PpoConfig {
+    /// Transitions per iteration.
+    pub fn batch_size(&self) -> usize {
+        self.n_envs * self.n_steps
+    }
+}
+
+impl PpoConfig {
+    /// Checks every value of `[ppo]`.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        at_least_one("ppo.n_envs", self.n_envs)?;
+        at_least_one("ppo.n_steps", self.n_steps)?;
+        at_least_one("ppo.minibatch_size", self.minibatch_size)?;
+        at_least_one("ppo.epochs", self.epochs)?;
+        at_least_one("ppo.iterations", self.iterations)?;
+        if self.minibatch_size > self.batch_size() {
+            return invalid(
+                "ppo.minibatch_size",
+                format!(
+                    "must not exceed ppo.n_envs * ppo.n_steps = {}, got {}",
+                    self.batch_size(),
+                    self.minibatch_size
+                ),
+            );
+        }
+        positive("ppo.target_kl", self.target_kl)?;
+        positive("ppo.kl_stop_factor", self.kl_stop_factor)?;
+        positive("ppo.learning_rate", self.learning_rate)?;
+        positive("ppo.adam_eps", self.adam_eps)?;
+        unit_interval("ppo.gamma", self.gamma)?;
+        unit_interval("ppo.gae_lambda", self.gae_lambda)?;
+        positive("ppo.clip_range", self.clip_range)?;
+        non_negative("ppo.vf_coef", self.vf_coef)?;
+        non_negative("ppo.ent_coef", self.ent_coef)?;
+        non_negative("ppo.bound_coef", self.bound_coef)?;
+        at_least_one("ppo.noise_repeat", self.noise_repeat)?;
+        positive("ppo.max_grad_norm", self.max_grad_norm)
+    }
+}
