@@ -4,6 +4,9 @@
 # (3-13 obstacles, fixed evaluation seeds) beside APF, runs the readout and
 # embedding-size studies and the mixed-size training, and writes RESULTS.md
 # with its plots. Rerun it to resume: finished runs and evaluations are kept.
+# Each finished run leaves results/experiments/<name>/ with its config,
+# metrics.csv, final checkpoint (final.safetensors) and evaluation
+# (transfer.json, as `actor eval --json` prints it): what is committed.
 #
 #   scripts/reproduce.sh [--quick] [--seeds K] [--models LIST] [--out DIR]
 #                        [--budget ITERATIONS] [--jobs J] [--no-studies]
@@ -106,6 +109,8 @@ run_one() {
   fi || { say "training $name failed; see $log"; return 1; }
   mkdir -p "$done_dir"
   cp "$dir/metrics.csv" "$done_dir/metrics.csv"
+  cp "$dir/config.toml" "$done_dir/config.toml"
+  cp "$dir/checkpoints/latest.safetensors" "$done_dir/final.safetensors"
   cp "$runs/$name.json" "$done_dir/info.json"
   local counts="3,5,7,9,11,13"
   grep -q '"model": "mlp"' "$runs/$name.json" && counts="7"

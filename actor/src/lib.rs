@@ -11,6 +11,7 @@
 
 #![deny(missing_docs)]
 
+pub mod cli;
 pub mod collector;
 pub mod log;
 pub mod policy;

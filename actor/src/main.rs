@@ -68,8 +68,8 @@ enum Command {
         #[arg(long, default_value_t = 7)]
         obstacles: usize,
         /// Seconds per measurement.
-        #[arg(long, default_value_t = 3.0)]
-        seconds: f64,
+        #[arg(long, default_value = "3", value_parser = actor::cli::positive_seconds)]
+        seconds: std::time::Duration,
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
@@ -87,8 +87,8 @@ enum Command {
         #[arg(long)]
         actors: usize,
         /// Seconds to wait for a learner that has not appeared yet.
-        #[arg(long, default_value_t = 30.0)]
-        startup_timeout: f64,
+        #[arg(long, default_value = "30", value_parser = actor::cli::seconds)]
+        startup_timeout: std::time::Duration,
         /// Claim another payload layout version (a test hook for the mismatch check).
         #[arg(long, hide = true)]
         layout_version: Option<u32>,
@@ -102,8 +102,8 @@ enum Command {
         connect: String,
         /// Seconds to keep trying to join, and to wait for a learner gone
         /// silent (its link may come back), before giving up.
-        #[arg(long, default_value_t = 60.0)]
-        learner_timeout: f64,
+        #[arg(long, default_value = "60", value_parser = actor::cli::seconds)]
+        learner_timeout: std::time::Duration,
     },
     /// Removes what the dead processes of a run left in shared memory.
     Cleanup {
@@ -139,7 +139,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     };
     let config_name = cli.config.as_ref().map_or_else(
         || "built-in SPEC defaults".to_string(),
-        |p| p.display().to_string(),
+        |p| Config::describe_file(p),
     );
     match cli.command {
         Command::Fam { input } => {
@@ -172,15 +172,31 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             } else {
                 progress_bar((obstacles.len() * episodes) as u64)
             };
-            let rows = evaluate(&config, policy.as_mut(), &obstacles, episodes, seed, || {
-                bar.inc(1)
-            })?;
+            for &n in &obstacles {
+                policy.check_obstacles(n)?;
+            }
+            // One count at a time, so that the rows that finished are shown
+            // even where a later one fails.
+            let mut rows = Vec::new();
+            let mut failure = None;
+            for &n in &obstacles {
+                match evaluate(&config, policy.as_mut(), &[n], episodes, seed, || bar.inc(1)) {
+                    Ok(row) => rows.extend(row),
+                    Err(e) => {
+                        failure = Some(e.context(format!("evaluating at {n} obstacles")));
+                        break;
+                    }
+                }
+            }
             bar.finish_and_clear();
             if json {
                 let report = serde_json::json!({"policy": policy.name(), "rows": rows});
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
                 print_table(&policy.name(), &rows);
+            }
+            if let Some(e) = failure {
+                return Err(e);
             }
         }
         Command::BenchEnv {
@@ -189,9 +205,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             json,
         } => {
             check_obstacle_count("--obstacles", obstacles)?;
-            if !seconds.is_finite() || seconds <= 0.0 {
-                bail!("--seconds must be positive");
-            }
             let r = actor::tools::bench::bench_env(&config, obstacles, seconds)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
@@ -214,7 +227,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 run,
                 actor_id,
                 actors,
-                startup_timeout: std::time::Duration::from_secs_f64(startup_timeout.max(0.0)),
+                startup_timeout,
                 layout_version: layout_version.unwrap_or(shm_types::LAYOUT_VERSION),
             };
             actor::say!("actor run: config {config_name}");
@@ -305,10 +318,10 @@ fn print_table(policy: &str, rows: &[EvalRow]) {
 }
 
 #[cfg(feature = "zenoh")]
-fn connect_remote(connect: String, learner_timeout: f64) -> anyhow::Result<()> {
+fn connect_remote(connect: String, learner_timeout: std::time::Duration) -> anyhow::Result<()> {
     let opts = actor::process::zenoh::RemoteOptions {
         connect,
-        learner_timeout: std::time::Duration::from_secs_f64(learner_timeout.max(0.0)),
+        learner_timeout,
     };
     actor::process::zenoh::run_remote_actor(&opts)
         .with_context(|| format!("remote actor via {}", opts.connect))?;
@@ -316,7 +329,7 @@ fn connect_remote(connect: String, learner_timeout: f64) -> anyhow::Result<()> {
 }
 
 #[cfg(not(feature = "zenoh"))]
-fn connect_remote(_connect: String, _learner_timeout: f64) -> anyhow::Result<()> {
+fn connect_remote(_connect: String, _learner_timeout: std::time::Duration) -> anyhow::Result<()> {
     bail!(
         "this actor is built without Zenoh: build it with `cargo build --release -p actor --features zenoh`"
     )

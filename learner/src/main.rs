@@ -59,8 +59,8 @@ enum Command {
         actors: usize,
         /// With `--transport shm`: seconds after which a dead actor's
         /// environments are left out of the iteration.
-        #[arg(long, default_value_t = 5.0)]
-        absent_after: f64,
+        #[arg(long, default_value = "5", value_parser = actor::cli::seconds)]
+        absent_after: std::time::Duration,
         /// With `--transport shm`: also take actors on other hosts, which
         /// connect to this Zenoh endpoint (`tcp/ADDRESS:PORT`; needs a build
         /// with `--features zenoh`). `--actors` may then be 0.
@@ -71,8 +71,8 @@ enum Command {
         remote_actors: usize,
         /// With `--listen`: seconds to wait for the remote actors to join
         /// before the first iteration.
-        #[arg(long, default_value_t = 30.0)]
-        join_wait: f64,
+        #[arg(long, default_value = "30", value_parser = actor::cli::seconds)]
+        join_wait: std::time::Duration,
     },
     /// Validates a run afterwards from its numbered checkpoints: writes
     /// validation.csv and checkpoints/best.safetensors as `[validation]`
@@ -249,26 +249,34 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             remote_actors,
             join_wait,
         } => {
-            let (config, run_dir) = match (config, run_dir, resume) {
+            let (config_path, run_dir) = match (config, run_dir, resume) {
                 (_, None, true) => anyhow::bail!("--resume needs the --run-dir of the run to continue"),
-                (None, Some(dir), true) => (Config::load(&dir.join("config.toml"))?, dir),
+                (None, Some(dir), true) => {
+                    let path = dir.join("config.toml");
+                    anyhow::ensure!(
+                        path.exists(),
+                        "{} holds no run to resume (no config.toml)",
+                        dir.display()
+                    );
+                    (path, dir)
+                }
                 (Some(path), dir, _) => {
-                    let config = Config::load(&path)?;
                     let stem = path
                         .file_stem()
                         .map_or("run".into(), |s| s.to_string_lossy().into_owned());
-                    let dir = dir.unwrap_or_else(|| {
-                        PathBuf::from("runs").join(format!("{stem}-seed{}", config.run.seed))
-                    });
-                    (config, dir)
+                    let seed = Config::load(&path)?.run.seed;
+                    let dir = dir.unwrap_or_else(|| PathBuf::from("runs").join(format!("{stem}-seed{seed}")));
+                    (path, dir)
                 }
                 (None, _, false) => anyhow::bail!("--config is required for a new run"),
             };
+            let config = Config::load(&config_path)?;
             let opts = RunOptions {
                 run_dir,
                 resume,
                 stop_after,
                 progress: !no_progress,
+                config_source: Config::describe_file(&config_path),
             };
             match transport {
                 Transport::Local if listen.is_some() => {
@@ -277,8 +285,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 Transport::Local => train(&config, &mut LocalSource::new(&config)?, &opts),
                 Transport::Shm if listen.is_some() => {
                     let run_id = run_id.context("--transport shm needs --run-id")?;
-                    let absent = std::time::Duration::from_secs_f64(absent_after.max(0.0));
-                    let join_wait = std::time::Duration::from_secs_f64(join_wait.max(0.0));
+                    let absent = absent_after;
                     let listen = listen.expect("matched");
                     remote_train(
                         &config,
@@ -293,7 +300,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }
                 Transport::Shm => {
                     let run_id = run_id.context("--transport shm needs --run-id")?;
-                    let absent = std::time::Duration::from_secs_f64(absent_after.max(0.0));
+                    let absent = absent_after;
                     let mut source = learner::source::shm::ShmSource::new(&config, &run_id, actors, absent)?;
                     actor::say!("learner: run id {run_id}, {actors} actor processes");
                     train(&config, &mut source, &opts)

@@ -14,6 +14,10 @@ use safetensors::SafeTensors;
 
 use crate::params::ParamSet;
 
+/// The largest file [`Checkpoint::load`] reads (a checkpoint of the largest
+/// model is a few megabytes).
+pub const MAX_CHECKPOINT_BYTES: u64 = 256 << 20;
+
 /// Why a checkpoint could not be written or read.
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -149,10 +153,23 @@ impl Checkpoint {
             path: path.display().to_string(),
             message,
         };
-        let buffer = std::fs::read(path).map_err(|source| CheckpointError::Io {
+        let io = |source| CheckpointError::Io {
             path: path.display().to_string(),
             source,
-        })?;
+        };
+        // A policy is megabytes: refuse what cannot be one (a device, a pipe,
+        // a huge file) before reading it all.
+        let meta = std::fs::metadata(path).map_err(io)?;
+        if !meta.is_file() {
+            return Err(format("not a regular file".into()));
+        }
+        if meta.len() > MAX_CHECKPOINT_BYTES {
+            return Err(format(format!(
+                "{} bytes, more than any checkpoint's {MAX_CHECKPOINT_BYTES}",
+                meta.len()
+            )));
+        }
+        let buffer = std::fs::read(path).map_err(io)?;
         let (_, header) = SafeTensors::read_metadata(&buffer).map_err(|e| format(e.to_string()))?;
         let st = SafeTensors::deserialize(&buffer).map_err(|e| format(e.to_string()))?;
         let mut ckpt = Checkpoint {

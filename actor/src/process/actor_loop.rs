@@ -158,7 +158,9 @@ fn transition_of(obs: &GraphObservation, s: &StepRecord) -> Transition {
     }
 }
 
-/// Loads the learner's weights into `model`, refusing another parameter layout.
+/// Loads the learner's weights into `model`, refusing another parameter
+/// layout and non-finite values (the learner never sends them; a message
+/// that holds them is not the learner's policy).
 pub fn load_weights(model: &ActorCritic, w: &WeightsMessage) -> anyhow::Result<()> {
     let hash = model.params.layout_hash();
     anyhow::ensure!(
@@ -169,6 +171,12 @@ pub fn load_weights(model: &ActorCritic, w: &WeightsMessage) -> anyhow::Result<(
         w.len,
         model.params.len()
     );
+    if let Some(name) = model.params.first_non_finite(w.valid()) {
+        anyhow::bail!(
+            "weights version {} hold a non-finite `{name}`: refused",
+            w.version
+        );
+    }
     model.params.set_flat(w.valid())?;
     Ok(())
 }

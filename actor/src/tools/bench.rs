@@ -22,14 +22,14 @@ pub struct EnvBench {
 }
 
 /// Runs each variant for `seconds` (after a short warm-up) and reports its rate.
-pub fn bench_env(config: &Config, obstacles: usize, seconds: f64) -> anyhow::Result<EnvBench> {
+pub fn bench_env(config: &Config, obstacles: usize, seconds: Duration) -> anyhow::Result<EnvBench> {
     let mut cfg = config.world.clone();
     cfg.obstacles = obstacles;
     let fam = Fam::new(&config.fam);
     let mut world = World::new(&cfg, &config.reward)?;
     let mut obs = GraphObservation::default();
-    let budget = Duration::from_secs_f64(seconds);
-    let warmup = Duration::from_secs_f64((seconds * 0.1).min(0.5));
+    let budget = seconds;
+    let warmup = (seconds / 10).min(Duration::from_millis(500));
 
     let mut world_only = |w: &mut World, _: &mut GraphObservation| {
         std::hint::black_box(w.position());

@@ -531,6 +531,22 @@ mod tests {
     }
 
     #[test]
+    fn a_non_finite_action_is_refused_and_leaves_the_world_as_it_was() {
+        let mut w = World::new(&WorldConfig::default(), &RewardConfig::default()).unwrap();
+        w.reset(3);
+        let before = w.state();
+        for bad in [
+            [f32::NAN, 0.0],
+            [0.0, f32::INFINITY],
+            [f32::NEG_INFINITY, f32::NAN],
+        ] {
+            assert!(w.step(bad).is_err(), "{bad:?}");
+        }
+        assert_eq!(w.state(), before);
+        assert!(w.step([0.5, 0.5]).is_ok());
+    }
+
+    #[test]
     fn straight_drive_at_full_speed_covers_top_speed_times_time() {
         let far = [Vec2::new(0.0, 2.0)];
         let mut w = scene(Vec2::new(-1.5, -1.0), Vec2::new(1.7, -1.0), &far);

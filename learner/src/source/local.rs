@@ -9,6 +9,7 @@ use model::ActorCritic;
 
 use super::{Collected, EpisodeRecord, TransitionSource};
 use crate::ppo::rollout::RolloutBuffer;
+use crate::train::stop;
 
 /// Steps every environment of the run in this process, as actor 0 of 1.
 pub struct LocalSource {
@@ -64,6 +65,7 @@ impl TransitionSource for LocalSource {
         );
         let mut episodes = Vec::new();
         for t in 0..self.n_steps {
+            stop::check()?;
             let mut sink = BufferSink {
                 buffer,
                 t,

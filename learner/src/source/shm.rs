@@ -25,6 +25,7 @@ use shm_types::{TrajectoryChunk, WeightsMessage, LAYOUT_VERSION, MAX_PARAMS};
 use crate::ppo::rollout::RolloutBuffer;
 use crate::source::gather::{EpisodeTracker, Gather, Presence, Verdict};
 use crate::source::{Collected, TransitionSource};
+use crate::train::stop::{self, Interrupted};
 
 /// The learner's ports of a run.
 pub struct ShmSource {
@@ -90,7 +91,11 @@ impl ShmSource {
     }
 
     pub(crate) fn publish(&self, policy: &ActorCritic, version: u64) -> anyhow::Result<()> {
-        self.send_weights(version, policy.params.layout_hash(), &policy.params.to_flat()?)
+        let flat = policy.params.to_flat()?;
+        if let Some(name) = policy.params.first_non_finite(&flat) {
+            bail!("refusing to publish weights whose parameter `{name}` is not finite");
+        }
+        self.send_weights(version, policy.params.layout_hash(), &flat)
     }
 
     /// Writes a [`WeightsMessage`] in place in a loaned sample, sends it and
@@ -206,8 +211,9 @@ impl TransitionSource for ShmSource {
         let mut last_check = Instant::now();
         while !gather.complete() {
             if !transport::wait_slice(&self.waitset, &guard, &self.chunk_ready)? {
-                bail!("interrupted while waiting for the actors");
+                return Err(Interrupted.into());
             }
+            stop::check()?;
             self.drain(&mut gather, buffer)?;
             if last_check.elapsed() >= WAIT_SLICE {
                 last_check = Instant::now();

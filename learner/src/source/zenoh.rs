@@ -29,6 +29,7 @@ use crate::ppo::rollout::RolloutBuffer;
 use crate::source::gather::{EpisodeTracker, Gather, Presence, Verdict};
 use crate::source::shm::ShmSource;
 use crate::source::{Collected, TransitionSource};
+use crate::train::stop::{self, Interrupted};
 
 /// How long a slot handed to a joining actor stays reserved for it before
 /// its liveliness token shows.
@@ -303,7 +304,11 @@ impl TransitionSource for ZenohSource {
         if let Some(local) = &self.local {
             local.publish(policy, version)?;
         }
-        self.publish_remote(version, policy.params.layout_hash(), &policy.params.to_flat()?)?;
+        let flat = policy.params.to_flat()?;
+        if let Some(name) = policy.params.first_non_finite(&flat) {
+            bail!("refusing to publish weights whose parameter `{name}` is not finite");
+        }
+        self.publish_remote(version, policy.params.layout_hash(), &flat)?;
         let publish_s = start.elapsed().as_secs_f64();
 
         let actors = self.local_actors + self.remote_actors;
@@ -318,7 +323,7 @@ impl TransitionSource for ZenohSource {
                 // Both transports: a short wait on each in turn.
                 Some(local) => {
                     if !local.receive(Duration::from_millis(1), &mut gather, buffer)? {
-                        bail!("interrupted while waiting for the actors");
+                        return Err(Interrupted.into());
                     }
                     for chunk in self.chunks.try_iter() {
                         gather.accept(&chunk, buffer)?;
@@ -333,6 +338,7 @@ impl TransitionSource for ZenohSource {
                     }
                 }
             }
+            stop::check()?;
             if last_check.elapsed() >= WAIT_SLICE {
                 last_check = Instant::now();
                 if let Some(local) = &self.local {

@@ -4,7 +4,7 @@
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
+use anyhow::{bail, Context};
 use model::checkpoint::Checkpoint;
 use model::config::Config;
 use model::ActorCritic;
@@ -61,8 +61,14 @@ impl Run {
         })
     }
 
-    pub(crate) fn save(&mut self, path: &Path, source: &dyn TransitionSource) -> anyhow::Result<()> {
-        self.state.source = source.save_state()?;
+    /// Writes the run as it stands (with the source state last stored in
+    /// `state.source`) to `path`; refuses non-finite weights, so that no
+    /// checkpoint ever holds a diverged policy.
+    pub(crate) fn save(&mut self, path: &Path) -> anyhow::Result<()> {
+        self.model
+            .params
+            .check_finite()
+            .context("refusing to save the weights")?;
         self.state.adam_step = self.adam.step;
         let mut ckpt = Checkpoint::default();
         ckpt.add_params("", &self.model.params)?;
@@ -83,29 +89,81 @@ impl Run {
         Ok(())
     }
 
+    /// The run a checkpoint holds, which must be of `config`: a checkpoint
+    /// of another config is refused naming the first field that differs.
     pub(crate) fn load(
         path: &Path,
+        ckpt: &Checkpoint,
         config: &Config,
         source: &mut dyn TransitionSource,
     ) -> anyhow::Result<Self> {
-        let ckpt = Checkpoint::load(path)?;
+        let stored = ckpt
+            .metadata
+            .get("config")
+            .with_context(|| format!("{} carries no run config", path.display()))?;
+        let stored =
+            Config::from_toml(stored).with_context(|| format!("the config inside {}", path.display()))?;
+        if let Some(field) = stored.first_difference(config) {
+            bail!(
+                "{} was trained with another config than the run's: `{field}` differs",
+                path.display()
+            );
+        }
         let mut run = Self::fresh(config, source)?;
-        ckpt.load_params("", &run.model.params)
-            .map_err(anyhow::Error::msg)?;
-        run.adam.m = ckpt
-            .flat("adam.m.", &run.model.params)
-            .map_err(anyhow::Error::msg)?;
-        run.adam.v = ckpt
-            .flat("adam.v.", &run.model.params)
-            .map_err(anyhow::Error::msg)?;
+        let tensors = |e: String| {
+            anyhow::anyhow!(
+                "{}: its tensors do not fit a {} model: {e}",
+                path.display(),
+                config.model.kind.name()
+            )
+        };
+        ckpt.load_params("", &run.model.params).map_err(tensors)?;
+        run.adam.m = ckpt.flat("adam.m.", &run.model.params).map_err(tensors)?;
+        run.adam.v = ckpt.flat("adam.v.", &run.model.params).map_err(tensors)?;
         let blob = ckpt
             .blob("trainer.state")
-            .context("the checkpoint has no trainer state")?;
-        run.state = postcard::from_bytes(blob).context("the checkpoint's trainer state is unreadable")?;
+            .with_context(|| format!("{} has no trainer state", path.display()))?;
+        run.state = postcard::from_bytes(blob)
+            .with_context(|| format!("the trainer state in {} is unreadable", path.display()))?;
         run.adam.step = run.state.adam_step;
         source.restore_state(&run.state.source)?;
         Ok(run)
     }
+}
+
+/// The checkpoint a resume starts from: `latest.safetensors`, or where that
+/// is missing or unreadable (a disk that filled up, a file cut short), the
+/// newest readable numbered checkpoint. `None` where the run has none yet.
+pub(crate) fn newest_resumable(run_dir: &Path) -> anyhow::Result<Option<(PathBuf, Checkpoint)>> {
+    let readable = |path: &Path| {
+        Checkpoint::load(path)
+            .ok()
+            .filter(|c| c.blob("trainer.state").is_some())
+    };
+    let latest = latest_checkpoint(run_dir);
+    if let Some(ckpt) = readable(&latest) {
+        return Ok(Some((latest, ckpt)));
+    }
+    let mut numbered: Vec<(usize, PathBuf)> = match std::fs::read_dir(run_dir.join("checkpoints")) {
+        Ok(entries) => entries
+            .filter_map(|e| e.ok())
+            .filter_map(|e| {
+                let name = e.file_name().to_string_lossy().into_owned();
+                let k = name
+                    .strip_prefix("iter-")?
+                    .strip_suffix(".safetensors")?
+                    .parse()
+                    .ok()?;
+                Some((k, e.path()))
+            })
+            .collect(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+        Err(e) => return Err(e).with_context(|| format!("cannot list {}", run_dir.display())),
+    };
+    numbered.sort_by_key(|n| std::cmp::Reverse(n.0));
+    Ok(numbered
+        .into_iter()
+        .find_map(|(_, path)| readable(&path).map(|c| (path, c))))
 }
 
 /// The latest checkpoint of a run directory.

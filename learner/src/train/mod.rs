@@ -3,9 +3,11 @@
 //! keeps the best checkpoint ([`validation`]).
 
 pub mod checkpoint;
+pub mod lock;
 pub mod metrics;
 pub mod row_log;
 pub mod run;
+pub mod stop;
 pub mod validation;
 
 pub use checkpoint::{latest_checkpoint, numbered_checkpoint, CHECKPOINT_FORMAT};

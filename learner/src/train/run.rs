@@ -19,8 +19,12 @@ use anyhow::{bail, Context};
 use indicatif::{ProgressBar, ProgressStyle};
 use model::config::Config;
 
-use super::checkpoint::{copy_into_place, latest_checkpoint, numbered_checkpoint, staging, Run};
+use super::checkpoint::{
+    copy_into_place, latest_checkpoint, newest_resumable, numbered_checkpoint, staging, Run,
+};
+use super::lock::RunLock;
 use super::metrics::{IterationMetrics, MetricsFile};
+use super::stop::{self, Interrupted};
 use super::validation::{best_checkpoint, Validator};
 use crate::ppo;
 use crate::ppo::rollout::{explained_variance, RolloutBuffer};
@@ -41,34 +45,82 @@ pub struct RunOptions {
     pub stop_after: Option<usize>,
     /// Show a progress bar.
     pub progress: bool,
+    /// Where the config came from, as the first log line says it
+    /// ([`Config::describe_file`]).
+    pub config_source: String,
 }
 
-/// Trains `config` with transitions from `source`, in `opts.run_dir`.
-pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptions) -> anyhow::Result<()> {
+/// Opens the run directory for this learner: locked, and either a fresh run
+/// or the state to resume. Nothing is created for a `--resume` of a
+/// directory that holds no run, and a fresh run never overwrites one.
+fn open_run(
+    config: &Config,
+    source: &mut dyn TransitionSource,
+    opts: &RunOptions,
+) -> anyhow::Result<(RunLock, Run)> {
     let dir = &opts.run_dir;
-    std::fs::create_dir_all(dir.join("checkpoints"))
-        .with_context(|| format!("cannot create {}", dir.display()))?;
     let config_path = dir.join("config.toml");
-    let mut run = if opts.resume {
+    if opts.resume {
+        if !config_path.exists() {
+            bail!("{} holds no run to resume (no config.toml)", dir.display());
+        }
+        let lock = RunLock::acquire(dir)?;
         let saved =
             Config::load(&config_path).with_context(|| format!("cannot resume from {}", dir.display()))?;
-        if saved != *config {
+        if let Some(field) = saved.first_difference(config) {
             bail!(
-                "{} holds another config than the one given; resume with the run's own config",
+                "{} holds another config than the one given (`{field}` differs); resume with the run's own config",
                 config_path.display()
             );
         }
-        Run::load(&latest_checkpoint(dir), config, source)?
-    } else {
-        if latest_checkpoint(dir).exists() {
-            bail!(
-                "{} already holds a run: pass --resume to continue it, or choose another --run-dir",
-                dir.display()
-            );
-        }
-        std::fs::write(&config_path, config.to_toml())?;
-        Run::fresh(config, source)?
-    };
+        let run = match newest_resumable(dir)? {
+            Some((path, ckpt)) => {
+                if path != latest_checkpoint(dir) {
+                    actor::say!(
+                        "learner: {} is missing or unreadable; resuming from {}",
+                        latest_checkpoint(dir).display(),
+                        path.display()
+                    );
+                }
+                Run::load(&path, &ckpt, config, source)?
+            }
+            None => {
+                actor::say!(
+                    "learner: {} has no checkpoint yet; the run starts again from iteration 0",
+                    dir.display()
+                );
+                Run::fresh(config, source)?
+            }
+        };
+        return Ok((lock, run));
+    }
+    std::fs::create_dir_all(dir.join("checkpoints"))
+        .with_context(|| format!("cannot create {}", dir.display()))?;
+    let lock = RunLock::acquire(dir)?;
+    let holds_a_run =
+        config_path.exists() || dir.join("metrics.csv").exists() || newest_resumable(dir)?.is_some();
+    if holds_a_run {
+        bail!(
+            "{} already holds a run: pass --resume to continue it, or choose another --run-dir",
+            dir.display()
+        );
+    }
+    let tmp = staging(&config_path);
+    std::fs::write(&tmp, config.to_toml())?;
+    std::fs::rename(&tmp, &config_path)?;
+    Ok((lock, Run::fresh(config, source)?))
+}
+
+/// Trains `config` with transitions from `source`, in `opts.run_dir`.
+///
+/// A stop signal (Ctrl-C, SIGTERM) ends the run after a checkpoint of the
+/// last complete iteration, from which `--resume` continues; a diverged
+/// update (a NaN or an infinity in its loss, KL or gradient) ends it with an
+/// error naming the iteration, and nothing of that iteration is saved.
+pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptions) -> anyhow::Result<()> {
+    let dir = &opts.run_dir;
+    let (_lock, mut run) = open_run(config, source, opts)?;
+    stop::install()?;
     let mut metrics = MetricsFile::open(&dir.join("metrics.csv"), run.state.iteration)?;
     let mut validator = Validator::open(config, dir, run.state.iteration)?;
     let mut log = std::fs::OpenOptions::new()
@@ -80,14 +132,15 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         if opts.resume { "resumed" } else { "new" },
         config.run.seed,
         run.state.iteration,
-        config_path.display(),
+        opts.config_source,
         config.to_toml()
     );
     log.write_all(header.as_bytes())?;
     actor::say!(
-        "learner: run {} (seed {}), from iteration {}",
-        dir.display(),
+        "learner: config {}; seed {}; run {} from iteration {}",
+        opts.config_source,
         config.run.seed,
+        dir.display(),
         run.state.iteration
     );
 
@@ -106,9 +159,20 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
 
     let n_nodes = config.world.max_obstacles() + 2;
     let mut buffer = RolloutBuffer::new(config.ppo.n_envs, config.ppo.n_steps, n_nodes);
+    // The iteration of the newest checkpoint on disk.
+    let mut checkpointed = run.state.iteration;
     while run.state.iteration < last {
         let started = Instant::now();
-        let collected = source.collect(&run.model, run.state.iteration as u64, &mut buffer)?;
+        // The source as the last complete iteration left it: what a stop
+        // during this collection checkpoints.
+        let source_before = source.save_state()?;
+        let collected = match source.collect(&run.model, run.state.iteration as u64, &mut buffer) {
+            Err(e) if e.is::<Interrupted>() => {
+                run.state.source = source_before;
+                break;
+            }
+            other => other?,
+        };
         let update_start = Instant::now();
         let (adv, returns) = buffer.advantages_and_returns(config.ppo.gamma, config.ppo.gae_lambda);
         run.adam.lr = ppo::learning_rate(&config.ppo, run.state.iteration);
@@ -120,9 +184,15 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
             &returns,
             &config.ppo,
             &mut run.state.rng,
-        )?;
+        )
+        .with_context(|| {
+            format!(
+                "iteration {} stopped the run; its last finite checkpoint is {} (iteration {checkpointed})",
+                run.state.iteration + 1,
+                latest_checkpoint(dir).display()
+            )
+        })?;
         let update_seconds = update_start.elapsed().as_secs_f64();
-
         let s = &mut run.state;
         s.iteration += 1;
         let active = buffer.active_indices();
@@ -183,9 +253,8 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
             let started = Instant::now();
             let done = v.validate(&run.model, iteration, run.state.transitions)?;
             if done.is_best {
-                let best = best_checkpoint(dir);
-                run.save(&staging(&best), source)?;
-                std::fs::rename(staging(&best), &best)?;
+                run.state.source = source.save_state()?;
+                run.save(&best_checkpoint(dir))?;
                 saved_best = true;
             }
             let note = format!(
@@ -212,18 +281,41 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
                 actor::say!("{note}");
             }
         }
-        if iteration % config.run.checkpoint_every == 0 || iteration == last {
+        let stopping = stop::requested();
+        if iteration % config.run.checkpoint_every == 0 || iteration == last || stopping {
             let numbered = numbered_checkpoint(dir, iteration);
             if saved_best {
-                std::fs::copy(best_checkpoint(dir), &numbered)?;
+                copy_into_place(&best_checkpoint(dir), &numbered)?;
             } else {
-                run.save(&numbered, source)?;
+                run.state.source = source.save_state()?;
+                run.save(&numbered)?;
             }
             copy_into_place(&numbered, &latest_checkpoint(dir))?;
+            checkpointed = iteration;
+        }
+        if stopping {
+            break;
         }
     }
     bar.finish();
+    if stop::requested() {
+        // A stop during a collection abandoned it: the last complete
+        // iteration (whose source state was kept) may still need its checkpoint.
+        if checkpointed < run.state.iteration {
+            let numbered = numbered_checkpoint(dir, run.state.iteration);
+            run.save(&numbered)?;
+            copy_into_place(&numbered, &latest_checkpoint(dir))?;
+        }
+        let note = format!(
+            "stopped by a signal after iteration {} of {total}: checkpoint {}; --resume continues from it",
+            run.state.iteration,
+            latest_checkpoint(dir).display()
+        );
+        writeln!(log, "{note}")?;
+        actor::say!("learner: {note}");
+    } else {
+        writeln!(log, "stopped after iteration {} of {total}", run.state.iteration)?;
+    }
     source.finish()?;
-    writeln!(log, "stopped after iteration {} of {total}", run.state.iteration)?;
     Ok(())
 }

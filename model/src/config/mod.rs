@@ -36,12 +36,12 @@ use checks::invalid;
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The file could not be read.
-    #[error("cannot read config {path}: {source}")]
+    #[error("cannot read config {path}: {error}")]
     Io {
         /// The file.
         path: String,
-        /// The OS error.
-        source: std::io::Error,
+        /// The OS error (in the message, so not also a `source`).
+        error: std::io::Error,
     },
     /// The TOML is malformed, has an unknown key or a value of the wrong type.
     #[error("invalid config {path}: {message}")]
@@ -87,9 +87,9 @@ pub struct Config {
 impl Config {
     /// Reads, parses and validates a TOML config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+        let text = std::fs::read_to_string(path).map_err(|error| ConfigError::Io {
             path: path.display().to_string(),
-            source,
+            error,
         })?;
         Self::from_toml(&text).map_err(|e| match e {
             ConfigError::Parse { message, .. } => ConfigError::Parse {
@@ -113,6 +113,61 @@ impl Config {
     /// The resolved config as TOML, as written at the start of every run.
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("a Config always serialises")
+    }
+
+    /// A line that says which config a command resolved from `path`: how
+    /// many values the file sets, or that it sets none (an empty file is the
+    /// SPEC's defaults, which is worth saying).
+    pub fn describe_file(path: &Path) -> String {
+        fn leaves(v: &toml::Value) -> usize {
+            match v {
+                toml::Value::Table(t) => t.values().map(leaves).sum(),
+                _ => 1,
+            }
+        }
+        let set = std::fs::read_to_string(path)
+            .ok()
+            .and_then(|t| t.parse::<toml::Table>().ok())
+            .map_or(0, |t| t.values().map(leaves).sum());
+        match set {
+            0 => format!(
+                "{} (it sets no value: every value is the SPEC default)",
+                path.display()
+            ),
+            1 => format!("{} (1 value set, the others the SPEC defaults)", path.display()),
+            n => format!(
+                "{} ({n} values set, the others the SPEC defaults)",
+                path.display()
+            ),
+        }
+    }
+
+    /// The dotted name of the first field in which `self` and `other`
+    /// differ (`ppo.gamma`, say), or `None` when they are equal.
+    pub fn first_difference(&self, other: &Config) -> Option<String> {
+        fn walk(prefix: &str, a: &toml::Value, b: &toml::Value) -> Option<String> {
+            match (a, b) {
+                (toml::Value::Table(ta), toml::Value::Table(tb)) => {
+                    let mut keys: Vec<&String> = ta.keys().chain(tb.keys()).collect();
+                    keys.sort();
+                    keys.dedup();
+                    keys.into_iter().find_map(|k| {
+                        let name = if prefix.is_empty() {
+                            k.clone()
+                        } else {
+                            format!("{prefix}.{k}")
+                        };
+                        match (ta.get(k), tb.get(k)) {
+                            (Some(x), Some(y)) => walk(&name, x, y),
+                            _ => Some(name),
+                        }
+                    })
+                }
+                _ => (a != b).then(|| prefix.to_string()),
+            }
+        }
+        let value = |c: &Config| toml::Value::try_from(c).expect("a Config always serialises");
+        walk("", &value(self), &value(other))
     }
 
     /// Checks every section, then what one section asks of another.
@@ -272,6 +327,46 @@ mod tests {
     fn a_wrong_type_is_refused_by_name() {
         let err = Config::from_toml("[world]\nmax_steps = \"long\"\n").unwrap_err();
         assert!(err.to_string().contains("max_steps"), "{err}");
+    }
+
+    #[test]
+    fn a_missing_file_is_named_once_and_an_empty_one_described() {
+        let err = format!(
+            "{:#}",
+            anyhow::Error::new(Config::load(Path::new("/nonexistent/x.toml")).unwrap_err())
+        );
+        assert_eq!(err.matches("No such file").count(), 1, "{err}");
+        let dir = std::env::temp_dir().join(format!("config-describe-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let empty = dir.join("empty.toml");
+        std::fs::write(&empty, "").unwrap();
+        assert_eq!(Config::load(&empty).unwrap(), Config::default());
+        assert!(Config::describe_file(&empty).contains("sets no value"));
+        let two = dir.join("two.toml");
+        std::fs::write(&two, "[world]\nobstacles = 5\n[run]\nseed = 3\n").unwrap();
+        assert!(
+            Config::describe_file(&two).contains("2 values set"),
+            "{}",
+            Config::describe_file(&two)
+        );
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn the_first_difference_is_named_by_its_field() {
+        let a = Config::default();
+        let mut b = a.clone();
+        assert_eq!(a.first_difference(&b), None);
+        b.ppo.gamma = 0.995;
+        assert_eq!(a.first_difference(&b).as_deref(), Some("ppo.gamma"));
+        b.world.obstacles = 5;
+        assert_eq!(
+            a.first_difference(&b).as_deref(),
+            Some("ppo.gamma"),
+            "sections in name order"
+        );
+        b.ppo.gamma = a.ppo.gamma;
+        assert_eq!(b.first_difference(&a).as_deref(), Some("world.obstacles"));
     }
 
     #[test]
