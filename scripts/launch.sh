@@ -17,7 +17,10 @@
 #                        builds with --features zenoh; --actors may be 0
 #   --remote-actors R    remote actor slots (default 1)
 #
-# Ctrl-C stops every process cleanly. The exit status is the learner's.
+# On a terminal the learner shows a progress bar (iterations, transitions/s,
+# return, success, ETA); otherwise one log line per iteration. Ctrl-C stops
+# every process cleanly after a checkpoint of the last complete iteration.
+# The exit status is the learner's (130 after Ctrl-C).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 config="$root/configs/paper.toml"
@@ -85,8 +88,11 @@ stop_all() {
 }
 trap stop_all INT TERM
 
+# A progress bar on a terminal; the log lines otherwise.
+progress=(--no-progress)
+[ -t 2 ] && progress=()
 "$bin/learner" train "${learner_args[@]}" --transport shm --run-id "$run_id" --actors "$actors" \
-  "${remote_args[@]}" --no-progress "${extra[@]}" &
+  "${remote_args[@]}" "${progress[@]}" "${extra[@]}" &
 learner=$!
 pids+=("$learner")
 

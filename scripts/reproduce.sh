@@ -100,6 +100,12 @@ experiments() {
 run_one() {
   local name="$1" dir="$runs/$1" done_dir="$exp/$1"
   local log="$runs/$name.log"
+  # A run committed at this budget (its final checkpoint and evaluation) is done.
+  if [ -f "$done_dir/final.safetensors" ] && [ -f "$done_dir/transfer.json" ] \
+     && grep -q "\"budget\": $budget," "$done_dir/info.json" 2>/dev/null; then
+    say "$name: done before ($budget iterations, $done_dir)"
+    return 0
+  fi
   local resume=()
   [ -f "$dir/checkpoints/latest.safetensors" ] && resume=(--resume)
   if [ "${#resume[@]}" = 1 ]; then

@@ -47,9 +47,13 @@ fn reproduce_quick_writes_a_complete_results_file_into_its_folder_only() {
         committed,
         "the committed RESULTS.md was left alone"
     );
-    // A rerun resumes: nothing is trained again, the report is rewritten.
+    // A rerun resumes: a run finished at this budget is not started again,
+    // and the report is rewritten.
+    let report = dir.join("RESULTS.md");
+    std::fs::remove_file(&report).unwrap();
     reproduce_quick();
     let log = std::fs::read_to_string(dir.join("runs/reproduce/fam-hgnn-s0/train.log")).unwrap();
-    assert_eq!(log.matches("stopped after iteration 2").count(), 2, "{log}");
+    assert_eq!(log.matches("stopped after iteration 2").count(), 1, "{log}");
     assert_eq!(log.matches("new run").count(), 1, "{log}");
+    assert!(report.exists(), "the report is written again");
 }

@@ -9,7 +9,7 @@ use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use actor::policy::apf::Apf;
-use actor::policy::network::NetworkPolicy;
+use actor::policy::network::{ActionMode, NetworkPolicy};
 use actor::policy::Policy;
 use actor::tools::eval::{evaluate, EvalRow};
 use actor::world::fam::Fam;
@@ -58,6 +58,10 @@ enum Command {
         /// Evaluation seed; episode seeds derive from it, the count and the index.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// How a checkpoint acts: `mean`, the SPEC's deterministic policy, or
+        /// `sample`, the clipped Gaussian sample (SB3's `predict` default).
+        #[arg(long, value_enum, default_value = "mean")]
+        mode: ActionMode,
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
@@ -113,19 +117,45 @@ enum Command {
     },
     /// Draws one episode as an SVG.
     Render {
-        /// `apf`, or the path of a trained checkpoint.
-        #[arg(long)]
-        policy: String,
-        /// Obstacle count.
-        #[arg(long, default_value_t = 7)]
-        obstacles: usize,
-        /// Episode seed.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Output SVG file.
+        #[command(flatten)]
+        episode: EpisodeArgs,
+        /// Output file: `.svg` (the path and a few moments' attention) or
+        /// `.gif` (the episode animated).
         #[arg(long)]
         out: PathBuf,
+        /// With a `.gif`: a frame every this many steps.
+        #[arg(long, default_value_t = 12)]
+        every: usize,
     },
+    /// The FAM attention of the robot's edges at one step of an episode,
+    /// rule by rule, and the policy's action there.
+    Explain {
+        #[command(flatten)]
+        episode: EpisodeArgs,
+        /// The step to explain (0: the episode's first observation).
+        #[arg(long, default_value_t = 0)]
+        step: u32,
+        /// Only the edges between the robot and its nearest obstacle.
+        #[arg(long)]
+        nearest: bool,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// One episode of a policy, as `render` and `explain` take it.
+#[derive(clap::Args)]
+struct EpisodeArgs {
+    /// `apf`, or the path of a trained checkpoint.
+    #[arg(long)]
+    policy: String,
+    /// Obstacle count.
+    #[arg(long, default_value_t = 7)]
+    obstacles: usize,
+    /// Episode seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 fn main() {
@@ -157,6 +187,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             obstacles,
             episodes,
             seed,
+            mode,
             json,
         } => {
             for &n in &obstacles {
@@ -165,8 +196,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if episodes == 0 {
                 bail!("--episodes must be at least 1");
             }
-            actor::say!("actor eval: policy {policy}, seed {seed}, config {config_name}");
-            let mut policy = load_policy(&policy, &config)?;
+            // Without --config a checkpoint acts in the world it was trained in.
+            let config = match (&cli.config, policy.as_str()) {
+                (None, path) if path != "apf" => {
+                    let (_, trained) = NetworkPolicy::load(std::path::Path::new(path))?;
+                    actor::say!(
+                        "actor eval: policy {path}, seed {seed}, mode {mode:?}, config the checkpoint's own"
+                    );
+                    trained
+                }
+                _ => {
+                    actor::say!(
+                        "actor eval: policy {policy}, seed {seed}, mode {mode:?}, config {config_name}"
+                    );
+                    config
+                }
+            };
+            let mut policy = load_policy(&policy, &config, mode)?;
             let bar = if json {
                 ProgressBar::hidden()
             } else {
@@ -190,7 +236,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             bar.finish_and_clear();
             if json {
-                let report = serde_json::json!({"policy": policy.name(), "rows": rows});
+                let report =
+                    serde_json::json!({"policy": policy.name(), "mode": mode, "seed": seed, "rows": rows});
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
                 print_table(&policy.name(), &rows);
@@ -244,34 +291,80 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             actor::say!("actor cleanup: removed the resources of {removed} dead processes of run {run}");
         }
         Command::Render {
-            policy,
-            obstacles,
-            seed,
+            episode:
+                EpisodeArgs {
+                    policy,
+                    obstacles,
+                    seed,
+                },
             out,
+            every,
         } => {
             check_obstacle_count("--obstacles", obstacles)?;
+            let extension = out.extension().and_then(|e| e.to_str()).unwrap_or("");
+            if !matches!(extension, "svg" | "gif") {
+                bail!(
+                    "--out {}: the format follows the extension, .svg or .gif",
+                    out.display()
+                );
+            }
             actor::say!("actor render: policy {policy}, seed {seed}, config {config_name}");
             let mut config = config;
             config.world.obstacles = obstacles;
-            let mut policy = load_policy(&policy, &config)?;
-            let (svg, outcome) = actor::tools::render::render_episode(&config, policy.as_mut(), seed)?;
-            std::fs::write(&out, svg).with_context(|| format!("cannot write {}", out.display()))?;
+            let mut policy = load_policy(&policy, &config, ActionMode::Mean)?;
+            policy.check_obstacles(obstacles)?;
+            let (bytes, outcome, what) = if extension == "gif" {
+                let (gif, outcome, frames) =
+                    actor::tools::render::render_gif(&config, policy.as_mut(), seed, every)?;
+                (gif, outcome, format!("{frames} frames"))
+            } else {
+                let (svg, outcome) = actor::tools::render::render_episode(&config, policy.as_mut(), seed)?;
+                (svg.into_bytes(), outcome, "the path".to_string())
+            };
+            std::fs::write(&out, bytes).with_context(|| format!("cannot write {}", out.display()))?;
             actor::say!(
-                "wrote {}: {:?} after {} steps, return {:.2}",
+                "wrote {} ({what}): {:?} after {} steps, return {:.2}",
                 out.display(),
                 outcome.cause,
                 outcome.steps,
                 outcome.episode_return
             );
         }
+        Command::Explain {
+            episode:
+                EpisodeArgs {
+                    policy,
+                    obstacles,
+                    seed,
+                },
+            step,
+            nearest,
+            json,
+        } => {
+            check_obstacle_count("--obstacles", obstacles)?;
+            actor::say!("actor explain: policy {policy}, seed {seed}, step {step}, config {config_name}");
+            let mut config = config;
+            config.world.obstacles = obstacles;
+            let mut policy = load_policy(&policy, &config, ActionMode::Mean)?;
+            policy.check_obstacles(obstacles)?;
+            let x = actor::tools::explain::explain(&config, policy.as_mut(), seed, step)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&x)?);
+            } else {
+                print!("{}", x.to_text(nearest));
+            }
+        }
     }
     Ok(())
 }
 
-/// `apf`, or a checkpoint file. A checkpoint acts in the world of the
-/// config given (`--config`, default the SPEC's), whatever it was trained in.
-fn load_policy(name: &str, config: &Config) -> anyhow::Result<Box<dyn Policy>> {
+/// `apf`, or a checkpoint file acting in `mode`. A checkpoint acts in the
+/// world of `config`.
+fn load_policy(name: &str, config: &Config, mode: ActionMode) -> anyhow::Result<Box<dyn Policy>> {
     match name {
+        "apf" if mode == ActionMode::Sample => {
+            bail!("--mode sample needs a trained policy; APF is deterministic")
+        }
         "apf" => Ok(Box::new(Apf::new(&config.apf, &config.world))),
         path => {
             let path = std::path::Path::new(path);
@@ -282,7 +375,7 @@ fn load_policy(name: &str, config: &Config) -> anyhow::Result<Box<dyn Policy>> {
                 );
             }
             let (policy, _trained_with) = NetworkPolicy::load(path)?;
-            Ok(Box::new(policy))
+            Ok(Box::new(policy.with_mode(mode)))
         }
     }
 }
@@ -299,20 +392,35 @@ fn progress_bar(total: u64) -> ProgressBar {
 fn print_table(policy: &str, rows: &[EvalRow]) {
     println!("policy: {policy}");
     println!(
-        "{:>9} {:>8} {:>8} {:>8} {:>9} {:>8} {:>10} {:>11}",
-        "obstacles", "episodes", "success", "reached", "collided", "timeout", "out-of-map", "mean return"
+        "{:>9} {:>8} {:>8} {:>15} {:>8} {:>9} {:>8} {:>10} {:>11} {:>13}",
+        "obstacles",
+        "episodes",
+        "success",
+        "95% interval",
+        "reached",
+        "collided",
+        "timeout",
+        "out-of-map",
+        "mean return",
+        "steps (succ.)"
     );
     for r in rows {
+        let interval = format!("{:.1}-{:.1}%", 100.0 * r.success_ci[0], 100.0 * r.success_ci[1]);
+        let steps = r
+            .mean_steps_success
+            .map_or("-".to_string(), |s| format!("{s:.0}"));
         println!(
-            "{:>9} {:>8} {:>7.1}% {:>7.1}% {:>8.1}% {:>7.1}% {:>9.1}% {:>11.2}",
+            "{:>9} {:>8} {:>7.1}% {:>15} {:>7.1}% {:>8.1}% {:>7.1}% {:>9.1}% {:>11.2} {:>13}",
             r.obstacles,
             r.episodes,
             100.0 * r.success_rate,
+            interval,
             100.0 * r.reached_rate,
             100.0 * r.collision_rate,
             100.0 * r.timeout_rate,
             100.0 * r.out_of_map_rate,
-            r.mean_return
+            r.mean_return,
+            steps
         );
     }
 }

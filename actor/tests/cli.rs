@@ -206,3 +206,191 @@ fn render_writes_an_svg_of_the_episode() {
     assert_eq!(svg.matches("<title>obstacle").count(), 5);
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+/// The committed checkpoint of `results/`.
+fn committed_checkpoint() -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../results/fam-hgnn-7obs.safetensors")
+        .to_string_lossy()
+        .into_owned()
+}
+
+#[test]
+fn render_animates_an_episode_as_a_gif() {
+    let dir = temp_dir("gif");
+    let gif = dir.join("episode.gif");
+    let out = actor(&[
+        "render",
+        "--policy",
+        &committed_checkpoint(),
+        "--seed",
+        "3",
+        "--every",
+        "20",
+        "--out",
+        gif.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let said = String::from_utf8_lossy(&out.stderr);
+    let mut options = gif::DecodeOptions::new();
+    options.set_color_output(gif::ColorOutput::RGBA);
+    let mut decoder = options.read_info(std::fs::File::open(&gif).unwrap()).unwrap();
+    let mut frames = 0;
+    while decoder.read_next_frame().unwrap().is_some() {
+        frames += 1;
+    }
+    // One frame every 20 steps and the last: the count follows the episode's length.
+    let steps: usize = said
+        .split(" after ")
+        .nth(1)
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .expect("the steps are said");
+    assert_eq!(
+        frames,
+        steps.div_ceil(20) + usize::from(!(steps - 1).is_multiple_of(20)),
+        "{said}"
+    );
+    assert!(said.contains(&format!("{frames} frames")), "{said}");
+    let bad = actor(&[
+        "render",
+        "--policy",
+        "apf",
+        "--out",
+        dir.join("x.png").to_str().unwrap(),
+    ]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains(".svg or .gif"));
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn explain_gives_the_attention_of_actor_fam_and_normalised_rules() {
+    let dir = temp_dir("explain");
+    let explained = stdout_json(&actor(&[
+        "explain",
+        "--policy",
+        &committed_checkpoint(),
+        "--obstacles",
+        "7",
+        "--seed",
+        "3",
+        "--step",
+        "150",
+        "--json",
+    ]));
+    // The same scene through `actor fam`.
+    let scene = serde_json::json!({"scenes": [{"nodes": explained["nodes"]}]});
+    let input = dir.join("scene.json");
+    std::fs::write(&input, scene.to_string()).unwrap();
+    let fam = stdout_json(&actor(&["fam", "--input", input.to_str().unwrap()]));
+    let edges = fam["scenes"][0]["edges"].as_array().expect("fam's edges");
+    let n = explained["nodes"].as_array().unwrap().len();
+    let explained_edges = explained["edges"].as_array().unwrap();
+    assert_eq!(explained_edges.len(), 2 * (n - 1), "every edge of the robot");
+    for e in explained_edges {
+        let (src, dst) = (e["src"].as_u64().unwrap(), e["dst"].as_u64().unwrap());
+        let same = edges
+            .iter()
+            .find(|f| f["src"].as_u64() == Some(src) && f["dst"].as_u64() == Some(dst))
+            .unwrap_or_else(|| panic!("actor fam has no edge {src} -> {dst}"));
+        let a = e["attention"].as_f64().unwrap();
+        assert_eq!(
+            a as f32,
+            same["attention"].as_f64().unwrap() as f32,
+            "{src} -> {dst}"
+        );
+        let rules = e["rules"].as_array().unwrap();
+        if src + dst == 1 {
+            assert!(
+                rules.is_empty() && a == 1.0,
+                "the robot-target pair is fixed at 1"
+            );
+            continue;
+        }
+        assert_eq!(rules.len(), 9);
+        let weights: f64 = rules.iter().map(|r| r["weight"].as_f64().unwrap()).sum();
+        assert!(
+            (weights - 1.0).abs() < 1e-5,
+            "{src} -> {dst}: the weights sum to {weights}"
+        );
+        let mean: f64 = rules
+            .iter()
+            .map(|r| r["weight"].as_f64().unwrap() * r["consequent"].as_f64().unwrap())
+            .sum();
+        assert!((mean - a).abs() < 1e-5, "{src} -> {dst}: {mean} against {a}");
+    }
+    let text = actor(&[
+        "explain",
+        "--policy",
+        &committed_checkpoint(),
+        "--seed",
+        "3",
+        "--step",
+        "150",
+        "--nearest",
+    ]);
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert_eq!(text.matches("| rule |").count(), 2, "{text}");
+    assert!(text.contains("action (left, right wheel)"), "{text}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn eval_samples_or_takes_the_mean_and_says_how_sure_each_rate_is() {
+    let run = |mode: &str| {
+        stdout_json(&actor(&[
+            "eval",
+            "--policy",
+            &committed_checkpoint(),
+            "--obstacles",
+            "5,9",
+            "--episodes",
+            "20",
+            "--seed",
+            "4",
+            "--mode",
+            mode,
+            "--json",
+        ]))
+    };
+    let (mean, sample) = (run("mean"), run("sample"));
+    assert_eq!(sample, run("sample"), "sampling is seeded by the episode");
+    assert_eq!(
+        (mean["mode"].as_str(), sample["mode"].as_str()),
+        (Some("mean"), Some("sample"))
+    );
+    assert_ne!(mean["rows"], sample["rows"], "the sample acts otherwise");
+    for row in mean["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .chain(sample["rows"].as_array().unwrap())
+    {
+        let rate = row["success_rate"].as_f64().unwrap();
+        let ci = row["success_ci"].as_array().unwrap();
+        let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
+        assert!(lo <= rate && rate <= hi && hi - lo > 0.05, "{row}");
+        if rate > 0.0 {
+            let steps = row["mean_steps_success"].as_f64().unwrap();
+            assert!(steps > 0.0 && steps <= 2000.0, "{row}");
+        }
+    }
+    let table = actor(&[
+        "eval",
+        "--policy",
+        &committed_checkpoint(),
+        "--obstacles",
+        "5",
+        "--episodes",
+        "5",
+    ]);
+    let table = String::from_utf8_lossy(&table.stdout);
+    assert!(
+        table.contains("95% interval") && table.contains("steps (succ.)"),
+        "{table}"
+    );
+    let apf = actor(&["eval", "--policy", "apf", "--mode", "sample", "--episodes", "1"]);
+    assert!(!apf.status.success());
+    assert!(String::from_utf8_lossy(&apf.stderr).contains("--mode sample"));
+}

@@ -98,13 +98,27 @@ enum Command {
         from: usize,
     },
     /// Draws return and success rate against transitions (mean and spread over runs).
+    ///
+    /// `--run-dir A B` draws one setup's runs; `--compare paper=A,B
+    /// --compare reliable=C,D` draws labelled setups side by side.
     Plot {
         /// Run directories (one or more seeds of one setup).
-        #[arg(long = "run-dir", required = true, num_args = 1..)]
+        #[arg(long = "run-dir", num_args = 1.., required_unless_present = "compare")]
         run_dirs: Vec<PathBuf>,
+        /// A labelled setup, `LABEL=DIR[,DIR...]` (repeat it for each setup).
+        #[arg(long, conflicts_with = "run_dirs")]
+        compare: Vec<String>,
         /// Output PNG (default: curves.png in the first run directory).
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+    /// Writes the run's page, D/report.html: curves, validation, the latest
+    /// validation episode, the size transfer, the config (training rewrites
+    /// it after each validation).
+    Report {
+        /// The run directory.
+        #[arg(long)]
+        run_dir: PathBuf,
     },
     /// Times one PPO minibatch step and actor-side forward passes.
     BenchUpdate {
@@ -360,10 +374,32 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Plot { run_dirs, out } => {
-            let out = out.unwrap_or_else(|| run_dirs[0].join("curves.png"));
-            learner::report::plot::plot_runs(&run_dirs, &out)?;
+        Command::Plot {
+            run_dirs,
+            compare,
+            out,
+        } => {
+            let groups: Vec<(String, Vec<PathBuf>)> = if compare.is_empty() {
+                vec![(String::new(), run_dirs)]
+            } else {
+                compare
+                    .iter()
+                    .map(|c| {
+                        let (label, dirs) = c
+                            .split_once('=')
+                            .with_context(|| format!("--compare {c}: write LABEL=DIR[,DIR...]"))?;
+                        Ok((label.to_string(), dirs.split(',').map(PathBuf::from).collect()))
+                    })
+                    .collect::<anyhow::Result<_>>()?
+            };
+            let out = out.unwrap_or_else(|| groups[0].1[0].join("curves.png"));
+            learner::report::plot::plot_groups(&groups, &out)?;
             actor::say!("wrote {}", out.display());
+            Ok(())
+        }
+        Command::Report { run_dir } => {
+            let path = learner::report::run_page::write_run_page(&run_dir)?;
+            actor::say!("wrote {}", path.display());
             Ok(())
         }
         Command::BenchUpdate {

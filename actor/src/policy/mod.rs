@@ -16,6 +16,12 @@ pub trait Policy {
     /// The action for `obs`.
     fn act(&mut self, obs: &GraphObservation) -> anyhow::Result<[f32; 2]>;
 
+    /// A new episode, seeded `seed`, starts: a stochastic policy reseeds
+    /// here, so that an episode's actions depend on its seed alone.
+    fn begin_episode(&mut self, seed: u64) {
+        let _ = seed;
+    }
+
     /// Fails unless the policy can act in scenes of `obstacles` obstacles
     /// (the MLP baseline takes one count only).
     fn check_obstacles(&self, obstacles: usize) -> anyhow::Result<()> {

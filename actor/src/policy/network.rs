@@ -1,5 +1,7 @@
 //! A trained FAM-HGNN as a [`Policy`]: loaded from a checkpoint, acting
-//! deterministically with the Gaussian's mean (SPEC section 9).
+//! deterministically with the Gaussian's mean (SPEC section 9), or with a
+//! sample of the Gaussian, as Stable-Baselines3's `predict` does by default
+//! (the world clips either to the action bounds).
 
 use std::path::Path;
 
@@ -11,13 +13,29 @@ use shm_types::NODE_FEATURES;
 use crate::policy::Policy;
 use crate::world::observation::GraphObservation;
 use model::config::{Config, ModelKind};
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use rand_pcg::Pcg64Mcg;
 
-/// A checkpointed network acting with its mean action.
+/// How a network turns its Gaussian into an action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionMode {
+    /// The mean: the SPEC's deterministic policy.
+    #[default]
+    Mean,
+    /// A sample `mean + std * N(0, 1)`, its noise seeded by the episode.
+    Sample,
+}
+
+/// A checkpointed network acting with its mean action (or a sample).
 pub struct NetworkPolicy {
     model: ActorCritic,
     name: String,
     nodes: Vec<f32>,
     attention: Vec<f32>,
+    mode: ActionMode,
+    rng: Pcg64Mcg,
 }
 
 impl NetworkPolicy {
@@ -53,7 +71,15 @@ impl NetworkPolicy {
             name,
             nodes: Vec::new(),
             attention: Vec::new(),
+            mode: ActionMode::Mean,
+            rng: Pcg64Mcg::seed_from_u64(0),
         }
+    }
+
+    /// The policy acting in `mode`.
+    pub fn with_mode(mut self, mode: ActionMode) -> Self {
+        self.mode = mode;
+        self
     }
 
     /// The underlying model.
@@ -74,7 +100,23 @@ impl Policy for NetworkPolicy {
         obs.write_compact(&mut self.nodes, &mut self.attention);
         let batch = GraphBatch::from_slices(&self.nodes, &self.attention, n)?;
         let (means, _) = self.model.act(&batch)?;
-        Ok(means[0])
+        let mean = means[0];
+        Ok(match self.mode {
+            ActionMode::Mean => mean,
+            ActionMode::Sample => {
+                let log_std = self.model.log_std_values()?;
+                let mut a = mean;
+                for (k, x) in a.iter_mut().enumerate() {
+                    let noise: f32 = StandardNormal.sample(&mut self.rng);
+                    *x += log_std[k].exp() * noise;
+                }
+                a
+            }
+        })
+    }
+
+    fn begin_episode(&mut self, seed: u64) {
+        self.rng = Pcg64Mcg::seed_from_u64(model::seed::derive(seed, &[0x5A3]));
     }
 
     fn check_obstacles(&self, obstacles: usize) -> anyhow::Result<()> {

@@ -23,7 +23,7 @@ pub struct EpisodeOutcome {
 }
 
 /// One row of the size-transfer table: rates are fractions of the episodes.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct EvalRow {
     /// Obstacle count.
     pub obstacles: usize,
@@ -41,6 +41,29 @@ pub struct EvalRow {
     pub out_of_map_rate: f64,
     /// Mean undiscounted return.
     pub mean_return: f64,
+    /// The Wilson 95% interval of `success_rate`: how sure the rate is for
+    /// this many episodes.
+    #[serde(default)]
+    pub success_ci: [f64; 2],
+    /// Mean length of the successful episodes, steps (path efficiency);
+    /// `None` where none succeeded.
+    #[serde(default)]
+    pub mean_steps_success: Option<f64>,
+}
+
+/// The Wilson score interval of `successes` in `n` trials at 95%: unlike the
+/// normal approximation it stays inside `[0, 1]` and is sound at 0 and `n`.
+pub fn wilson_interval(successes: usize, n: usize) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    const Z: f64 = 1.959_963_984_540_054;
+    let (k, n) = (successes as f64, n as f64);
+    let p = k / n;
+    let denom = 1.0 + Z * Z / n;
+    let centre = (p + Z * Z / (2.0 * n)) / denom;
+    let half = Z * (p * (1.0 - p) / n + Z * Z / (4.0 * n * n)).sqrt() / denom;
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
 }
 
 impl EvalRow {
@@ -48,7 +71,15 @@ impl EvalRow {
     pub fn from_outcomes(obstacles: usize, outcomes: &[EpisodeOutcome]) -> Self {
         let n = outcomes.len().max(1) as f64;
         let rate = |f: &dyn Fn(&EpisodeOutcome) -> bool| outcomes.iter().filter(|o| f(o)).count() as f64 / n;
+        let successful: Vec<f64> = outcomes
+            .iter()
+            .filter(|o| o.cause == EndCause::Reached && !o.collided)
+            .map(|o| o.steps as f64)
+            .collect();
         Self {
+            success_ci: wilson_interval(successful.len(), outcomes.len()),
+            mean_steps_success: (!successful.is_empty())
+                .then(|| successful.iter().sum::<f64>() / successful.len() as f64),
             obstacles,
             episodes: outcomes.len(),
             success_rate: rate(&|o| o.cause == EndCause::Reached && !o.collided),
@@ -77,6 +108,7 @@ pub fn run_episode(
     mut on_step: impl FnMut(&World, &GraphObservation),
 ) -> anyhow::Result<EpisodeOutcome> {
     world.reset(seed);
+    policy.begin_episode(seed);
     let mut obs = GraphObservation::default();
     loop {
         obs.observe(world, fam);
@@ -128,6 +160,23 @@ pub fn evaluate(
 mod tests {
     use super::*;
     use crate::policy::apf::Apf;
+
+    #[test]
+    fn the_wilson_interval_matches_hand_values() {
+        // (p + z^2/2n -/+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n), z = 1.959964.
+        let close = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).abs() < 1e-9 && (a[1] - b[1]).abs() < 1e-9;
+        assert!(close(
+            wilson_interval(90, 100),
+            [0.825_634_338_495_086_5, 0.944_770_862_939_324_9]
+        ));
+        assert!(close(
+            wilson_interval(500, 1000),
+            [0.469_069_600_368_104_2, 0.530_930_399_631_895_8]
+        ));
+        assert!(close(wilson_interval(0, 10), [0.0, 0.277_532_799_862_889_2]));
+        assert!(close(wilson_interval(10, 10), [0.722_467_200_137_110_7, 1.0]));
+        assert_eq!(wilson_interval(0, 0), [0.0, 1.0]);
+    }
 
     #[test]
     fn the_end_rates_partition_the_episodes() {

@@ -1,6 +1,8 @@
-//! `actor render`: one episode drawn as an SVG: the map, the obstacles with
+//! `actor render`: one episode drawn as an SVG (the map, the obstacles with
 //! their collision range, the target, the robot's path, and at a few moments
-//! the robot's edges shaded by their FAM attention.
+//! the robot's edges shaded by their FAM attention), or animated as a GIF
+//! (the robot moving, its attention edges changing, one frame every few
+//! steps with the step and the return so far).
 
 use std::fmt::Write;
 
@@ -64,6 +66,173 @@ pub fn render_episode(
     Ok((svg, outcome))
 }
 
+/// The robot at one step of an animation.
+struct Frame {
+    step: u32,
+    position: Vec2,
+    heading: Vec2,
+    episode_return: f32,
+    /// `(other node position, attention of robot -> other)`.
+    edges: Vec<(Vec2, f32)>,
+}
+
+/// Side of a GIF frame's map, pixels.
+const GIF_MAP: u32 = 420;
+/// Height of a GIF frame's caption band, pixels.
+const GIF_CAPTION: u32 = 44;
+
+/// Runs one episode and returns it as an animated GIF, one frame every
+/// `every` steps (and the last), with its outcome and the frame count.
+pub fn render_gif(
+    config: &Config,
+    policy: &mut dyn Policy,
+    seed: u64,
+    every: usize,
+) -> anyhow::Result<(Vec<u8>, EpisodeOutcome, usize)> {
+    anyhow::ensure!(every >= 1, "a frame every {every} steps: must be at least 1");
+    let fam = Fam::new(&config.fam);
+    let mut world = World::new(&config.world, &config.reward)?;
+    let mut steps: Vec<Frame> = Vec::new();
+    let outcome = run_episode(&mut world, &fam, policy, seed, |w, obs| {
+        let node = |i: usize| Vec2::new(obs.nodes[i][0], obs.nodes[i][1]);
+        steps.push(Frame {
+            step: w.steps(),
+            position: w.position(),
+            heading: Vec2::new(obs.nodes[0][4], obs.nodes[0][5]),
+            episode_return: w.episode_return(),
+            edges: (1..obs.n_nodes())
+                .map(|k| (node(k), obs.attention[0][k]))
+                .collect(),
+        });
+    })?;
+    let last = steps.len() - 1;
+    let picks: Vec<usize> = (0..=last).filter(|&k| k % every == 0 || k == last).collect();
+    crate::tools::font::register_plot_font()?;
+    let (w, h) = (GIF_MAP, GIF_MAP + GIF_CAPTION);
+    let mut gif_bytes = Vec::new();
+    {
+        let mut encoder = gif::Encoder::new(&mut gif_bytes, w as u16, h as u16, &[])?;
+        encoder.set_repeat(gif::Repeat::Infinite)?;
+        let mut rgb = vec![0u8; (w * h * 3) as usize];
+        let path: Vec<Vec2> = steps.iter().map(|f| f.position).collect();
+        for &k in &picks {
+            draw_frame(
+                &mut rgb,
+                (w, h),
+                config,
+                &world,
+                &path[..=k],
+                &steps[k],
+                &outcome,
+                k == last,
+            )?;
+            let mut frame = gif::Frame::from_rgb_speed(w as u16, h as u16, &rgb, 20);
+            frame.delay = if k == last { 150 } else { 6 };
+            encoder.write_frame(&frame)?;
+        }
+    }
+    Ok((gif_bytes, outcome, picks.len()))
+}
+
+/// One GIF frame into `rgb`.
+#[allow(clippy::too_many_arguments)]
+fn draw_frame(
+    rgb: &mut [u8],
+    (w, h): (u32, u32),
+    config: &Config,
+    world: &World,
+    path: &[Vec2],
+    now: &Frame,
+    outcome: &EpisodeOutcome,
+    is_last: bool,
+) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    let c = &config.world;
+    let half = c.map_size / 2.0;
+    let scale = w as f32 / c.map_size;
+    let px = |p: Vec2| (((p.x + half) * scale) as i32, ((half - p.y) * scale) as i32);
+    let len = |m: f32| ((m * scale) as i32).max(1);
+    let root = BitMapBackend::with_buffer(rgb, (w, h)).into_drawing_area();
+    let err = |e| anyhow::anyhow!("drawing a frame: {e:?}");
+    root.fill(&WHITE).map_err(err)?;
+    root.draw(&Rectangle::new(
+        [(0, 0), (w as i32, w as i32)],
+        RGBColor(244, 244, 240).filled(),
+    ))
+    .map_err(err)?;
+    let grey = RGBColor(138, 138, 138);
+    for &o in world.obstacles() {
+        root.draw(&Circle::new(px(o), len(c.obstacle_radius), grey.filled()))
+            .map_err(err)?;
+        root.draw(&Circle::new(
+            px(o),
+            len(c.collision_distance()),
+            grey.stroke_width(1),
+        ))
+        .map_err(err)?;
+    }
+    let green = RGBColor(34, 170, 34);
+    root.draw(&Circle::new(
+        px(world.target()),
+        len(c.reach_distance()),
+        green.stroke_width(1),
+    ))
+    .map_err(err)?;
+    root.draw(&Circle::new(
+        px(world.target()),
+        len(c.target_radius),
+        green.filled(),
+    ))
+    .map_err(err)?;
+    for &(other, a) in &now.edges {
+        let shade = a.clamp(0.0, 1.0) as f64;
+        let style = RGBColor(224, 112, 0)
+            .mix(0.1 + 0.9 * shade)
+            .stroke_width(1 + (3.0 * shade) as u32);
+        root.draw(&PathElement::new(vec![px(now.position), px(other)], style))
+            .map_err(err)?;
+    }
+    let blue = RGBColor(16, 80, 192);
+    root.draw(&PathElement::new(
+        path.iter().map(|&p| px(p)).collect::<Vec<_>>(),
+        blue.stroke_width(2),
+    ))
+    .map_err(err)?;
+    root.draw(&Circle::new(
+        px(now.position),
+        len(c.robot_radius),
+        blue.mix(0.4).filled(),
+    ))
+    .map_err(err)?;
+    root.draw(&PathElement::new(
+        vec![
+            px(now.position),
+            px(now.position + now.heading * c.robot_radius * 1.6),
+        ],
+        blue.stroke_width(2),
+    ))
+    .map_err(err)?;
+    let font = ("sans-serif", 15).into_font();
+    let mut caption = format!("step {}, return so far {:.2}", now.step, now.episode_return);
+    if is_last {
+        let cause = format!("{:?}", outcome.cause).to_lowercase();
+        caption = format!(
+            "{cause} after {} steps, return {:.2}",
+            outcome.steps, outcome.episode_return
+        );
+    }
+    root.draw(&Text::new(caption, (8, w as i32 + 6), font.clone()))
+        .map_err(err)?;
+    root.draw(&Text::new(
+        "orange: the robot's edges, by FAM attention".to_string(),
+        (8, w as i32 + 25),
+        ("sans-serif", 12).into_font().color(&RGBColor(85, 85, 85)),
+    ))
+    .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
 fn draw(
     config: &Config,
     world: &World,
@@ -78,12 +247,39 @@ fn draw(
     let size = c.map_size * SCALE + 2.0 * MARGIN;
     let px = |p: Vec2| (MARGIN + (p.x + half) * SCALE, MARGIN + (half - p.y) * SCALE);
     let len = |m: f32| m * SCALE;
+    let cause = format!("{:?}", outcome.cause).to_lowercase();
+    let headline = format!(
+        "policy {policy}, {n} obstacles, seed {seed}: {cause} after {steps} steps, return {ret:.2}{coll}",
+        n = world.obstacle_count(),
+        steps = outcome.steps,
+        ret = outcome.episode_return,
+        coll = if outcome.collided {
+            ", collided"
+        } else {
+            ", no collision"
+        }
+    );
+    // The caption wraps inside the picture: about 0.55 em a character.
+    let lines: Vec<(String, f32, &str)> = wrap(&headline, ((size - 2.0 * MARGIN) / (14.0 * 0.55)) as usize)
+        .into_iter()
+        .map(|l| (l, 14.0, "#000"))
+        .chain(
+            [
+                "orange: the robot's edges at the marked moments, width and opacity by FAM attention",
+                "dashed: collision and reach ranges, map limit; red path: inside a collision range",
+            ]
+            .iter()
+            .flat_map(|l| wrap(l, ((size - 2.0 * MARGIN) / (12.0 * 0.55)) as usize))
+            .map(|l| (l, 12.0, "#555")),
+        )
+        .collect();
+    let caption_height = lines.iter().map(|(_, font, _)| font + 4.0).sum::<f32>() + 16.0;
     let mut s = String::new();
     let _ = writeln!(
         s,
         r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="sans-serif" font-size="12">"#,
         w = size,
-        h = size + CAPTION
+        h = size + caption_height.max(CAPTION)
     );
     let _ = writeln!(s, r##"<rect width="100%" height="100%" fill="#ffffff"/>"##);
     let (x0, y0) = px(Vec2::new(-half, half));
@@ -153,35 +349,47 @@ fn draw(
             step = snap.step
         );
     }
-    let cause = format!("{:?}", outcome.cause).to_lowercase();
-    let _ = writeln!(
-        s,
-        r##"<text x="{MARGIN}" y="{y1}" font-size="14">policy {policy}, {n} obstacles, seed {seed}: {cause} after {steps} steps, return {ret:.2}{coll}</text>"##,
-        y1 = size + 20.0,
-        n = world.obstacle_count(),
-        steps = outcome.steps,
-        ret = outcome.episode_return,
-        coll = if outcome.collided {
-            ", collided"
-        } else {
-            ", no collision"
-        }
-    );
-    for (k, line) in [
-        "orange: the robot's edges at the marked moments, width and opacity by FAM attention",
-        "dashed: collision and reach ranges, map limit; red path: inside a collision range",
-    ]
-    .iter()
-    .enumerate()
-    {
+    let mut y = size + 4.0;
+    for (line, font, fill) in &lines {
+        y += font + 4.0;
         let _ = writeln!(
             s,
-            r##"<text x="{MARGIN}" y="{y:.1}" fill="#555">{line}</text>"##,
-            y = size + 38.0 + 16.0 * k as f32
+            r##"<text x="{MARGIN}" y="{y:.1}" font-size="{font}" fill="{fill}">{}</text>"##,
+            xml_escape(line)
         );
     }
     s.push_str("</svg>\n");
     s
+}
+
+/// `text` cut into lines of at most `width` characters at spaces, a word
+/// longer than a line (a path, say) cut where the line ends.
+fn wrap(text: &str, width: usize) -> Vec<String> {
+    let width = width.max(1);
+    let mut lines = vec![String::new()];
+    let words = text.split(' ').flat_map(|w| {
+        let chars: Vec<char> = w.chars().collect();
+        chars
+            .chunks(width)
+            .map(|c| c.iter().collect::<String>())
+            .collect::<Vec<_>>()
+    });
+    for word in words {
+        let line = lines.last_mut().expect("one line at least");
+        if !line.is_empty() && line.len() + 1 + word.len() > width {
+            lines.push(word);
+        } else {
+            if !line.is_empty() {
+                line.push(' ');
+            }
+            line.push_str(&word);
+        }
+    }
+    lines
+}
+
+fn xml_escape(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
 }
 
 #[cfg(test)]
@@ -199,5 +407,54 @@ mod tests {
         assert!(svg.contains("<title>target</title>"));
         assert!(svg.matches("attention").count() >= MOMENTS * 8);
         assert!(svg.matches("stroke-width=\"2\"/>").count() as u32 >= outcome.steps - 1);
+    }
+
+    #[test]
+    fn a_long_caption_wraps_inside_the_picture() {
+        let lines = wrap("a b c dddd eeeee", 5);
+        assert_eq!(lines, ["a b c", "dddd", "eeeee"]);
+        assert!(lines.iter().all(|l| l.len() <= 5));
+        assert_eq!(wrap("abcdefgh", 3), ["abc", "def", "gh"]);
+        let c = Config::default();
+        let apf = Apf::new(&c.apf, &c.world);
+        let long_name = "runs/a-very-long-run-directory-name/checkpoints/iter-00300.safetensors".repeat(2);
+        let mut named = Named(apf, long_name);
+        let (svg, _) = render_episode(&c, &mut named, 4).unwrap();
+        let attr = |l: &str, k: &str| -> f32 {
+            l.split(&format!("{k}=\""))
+                .nth(1)
+                .unwrap()
+                .split('"')
+                .next()
+                .unwrap()
+                .parse()
+                .unwrap()
+        };
+        let header = svg.lines().next().unwrap();
+        let (width, height) = (attr(header, "width"), attr(header, "height"));
+        let captions: Vec<&str> = svg
+            .lines()
+            .filter(|l| l.starts_with(&format!("<text x=\"{MARGIN}\"")))
+            .collect();
+        assert!(captions.len() >= 4, "the name wraps onto lines of its own");
+        for l in captions {
+            let text = l.split('>').nth(1).unwrap().split('<').next().unwrap();
+            let font = attr(l, "font-size");
+            assert!(MARGIN + text.len() as f32 * 0.55 * font <= width, "{text}");
+            assert!(attr(l, "y") < height, "{text} below the picture");
+        }
+    }
+
+    /// APF under another name.
+    struct Named(Apf, String);
+
+    impl Policy for Named {
+        fn name(&self) -> String {
+            self.1.clone()
+        }
+
+        fn act(&mut self, obs: &crate::world::observation::GraphObservation) -> anyhow::Result<[f32; 2]> {
+            self.0.act(obs)
+        }
     }
 }

@@ -34,6 +34,34 @@ pub struct EdgeAttention {
     pub attention: f32,
 }
 
+/// The nine rules of one edge, x1-major (x1 Small with x2 Small, Medium,
+/// Large; then x1 Medium; then Large).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Firing {
+    /// Each rule's firing strength scaled by `exp(scale)`, so that the
+    /// strongest is 1 (the attention is a ratio, unchanged by the scale).
+    pub strength: [f32; 9],
+    /// Each rule's linear consequent `A1 x1 + A2 x2 + b`.
+    pub consequent: [f32; 9],
+    /// The log of the scale: the true strengths are `strength * exp(-scale)`.
+    pub scale: f32,
+}
+
+impl Firing {
+    /// The normalised firing strengths, which sum to 1 (Eq. 12's weights).
+    pub fn weights(&self) -> [f32; 9] {
+        let total: f32 = self.strength.iter().sum();
+        self.strength.map(|w| w / total)
+    }
+
+    /// The true firing strengths, `min` of the two memberships (they may
+    /// underflow to 0 for a far pair, whose weights stay exact).
+    pub fn true_strengths(&self) -> [f32; 9] {
+        let k = (-self.scale).exp();
+        self.strength.map(|w| w * k)
+    }
+}
+
 /// The Takagi-Sugeno system with its parameters prepared for evaluation.
 #[derive(Debug, Clone)]
 pub struct Fam {
@@ -78,9 +106,11 @@ impl Fam {
         (a_len, x2.to_degrees())
     }
 
-    /// The Takagi-Sugeno output for premises `(x1, x2)` (Eqs. 12-15).
+    /// The nine rules of premises `(x1, x2)`: each one's firing strength
+    /// (Eq. 13: the min of its two memberships, AND = min) and consequent
+    /// (Eq. 14), rules x1-major as in `fam.rules`.
     #[inline]
-    pub fn infer(&self, x1: f32, x2: f32) -> f32 {
+    pub fn fire(&self, x1: f32, x2: f32) -> Firing {
         let q1 = self.x1_mu.map(|mu| (x1 - mu) * (x1 - mu) * self.x1_inv_two_var);
         let q2 = self.x2_mu.map(|mu| (x2 - mu) * (x2 - mu) * self.x2_inv_two_var);
         // min(M1, M2) = exp(-max(q1, q2)); scale every strength by exp(s), with
@@ -88,14 +118,30 @@ impl Fam {
         let s = min3(q1).max(min3(q2));
         let m1 = q1.map(|q| (s - q).exp());
         let m2 = q2.map(|q| (s - q).exp());
-        let (mut num, mut den) = (0.0f32, 0.0f32);
+        let mut firing = Firing {
+            scale: s,
+            strength: [0.0; 9],
+            consequent: [0.0; 9],
+        };
         for (i, m1_i) in m1.iter().enumerate() {
             for (j, m2_j) in m2.iter().enumerate() {
                 let [a1, a2, b] = self.rules[3 * i + j];
-                let w = m1_i.min(*m2_j);
-                num += w * (a1 * x1 + a2 * x2 + b);
-                den += w;
+                firing.strength[3 * i + j] = m1_i.min(*m2_j);
+                firing.consequent[3 * i + j] = a1 * x1 + a2 * x2 + b;
             }
+        }
+        firing
+    }
+
+    /// The Takagi-Sugeno output for premises `(x1, x2)` (Eqs. 12-15): the
+    /// firing-weighted mean of the rules' consequents.
+    #[inline]
+    pub fn infer(&self, x1: f32, x2: f32) -> f32 {
+        let f = self.fire(x1, x2);
+        let (mut num, mut den) = (0.0f32, 0.0f32);
+        for (w, c) in f.strength.iter().zip(&f.consequent) {
+            num += w * c;
+            den += w;
         }
         num / den
     }

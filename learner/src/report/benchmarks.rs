@@ -24,7 +24,7 @@ use crate::train::metrics::MetricsTable;
 /// `notes` (markdown, optional) is included as the section on what was tried.
 pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) -> anyhow::Result<()> {
     std::fs::create_dir_all(plots)?;
-    super::plot::register_plot_font()?;
+    actor::tools::font::register_plot_font()?;
     let commands = read_commands(&dir.join("commands.tsv"))?;
     let cmd = |key: &str| {
         commands

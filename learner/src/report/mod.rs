@@ -1,6 +1,8 @@
 //! What a person reads: `BENCHMARKS.md` ([`benchmarks`]), `RESULTS.md`
-//! ([`results`]) and training curves ([`plot`]).
+//! ([`results`]), training curves ([`plot`]) and a run's page
+//! ([`run_page`]).
 
 pub mod benchmarks;
 pub mod plot;
 pub mod results;
+pub mod run_page;

@@ -1,11 +1,10 @@
 //! `learner plot`: training curves of one or more runs (mean and spread over
 //! seeds), as the paper's Figs. 8-10 draw them.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use plotters::prelude::*;
-use plotters::style::{register_font, FontStyle};
 
 use crate::train::metrics::MetricsTable;
 
@@ -27,14 +26,6 @@ pub(crate) struct Band {
     pub(crate) mean: Vec<f64>,
     pub(crate) lo: Vec<f64>,
     pub(crate) hi: Vec<f64>,
-}
-
-/// Registers the embedded DejaVu Sans as plotters' `sans-serif`, so that
-/// every plot draws text without a system font.
-pub(crate) fn register_plot_font() -> anyhow::Result<()> {
-    static FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
-    register_font("sans-serif", FontStyle::Normal, FONT)
-        .map_err(|_| anyhow::anyhow!("cannot load the plot font"))
 }
 
 /// The `column` of every run against its transitions, as a [`Band`].
@@ -67,59 +58,92 @@ pub(crate) fn band(tables: &[&MetricsTable], column: &str) -> anyhow::Result<Ban
     Ok(b)
 }
 
+/// A count as people read it on an axis: `5M`, `250k`, `800`.
+pub fn si(x: f64) -> String {
+    let (v, unit) = match x.abs() {
+        a if a >= 1e9 => (x / 1e9, "G"),
+        a if a >= 1e6 => (x / 1e6, "M"),
+        a if a >= 1e3 => (x / 1e3, "k"),
+        _ => (x, ""),
+    };
+    let text = format!("{v:.1}");
+    format!("{}{unit}", text.strip_suffix(".0").unwrap_or(&text))
+}
+
 /// Draws the return and the success rate against transitions into `out`
-/// (PNG). Where every run has a `validation.csv`, the success panel also
-/// shows the deterministic success on the validation scenes.
+/// (PNG), for one setup's runs (the mean and the min-max band over them).
+/// Where every run has a `validation.csv`, the success panel also shows the
+/// deterministic success on the validation scenes.
 pub fn plot_runs(run_dirs: &[impl AsRef<Path>], out: &Path) -> anyhow::Result<()> {
-    if run_dirs.is_empty() {
+    let dirs: Vec<PathBuf> = run_dirs.iter().map(|d| d.as_ref().to_path_buf()).collect();
+    plot_groups(&[(String::new(), dirs)], out)
+}
+
+/// [`plot_runs`] for several setups side by side, each `(label, its runs)`
+/// in a colour of its own (the paper's config against a recipe, say).
+pub fn plot_groups(groups: &[(String, Vec<PathBuf>)], out: &Path) -> anyhow::Result<()> {
+    if groups.is_empty() || groups.iter().any(|(_, d)| d.is_empty()) {
         bail!("no run directory given");
     }
-    let tables: Vec<MetricsTable> = run_dirs
+    let tables: Vec<Vec<MetricsTable>> = groups
         .iter()
-        .map(|d| MetricsTable::read(&d.as_ref().join("metrics.csv")))
-        .collect::<anyhow::Result<_>>()?;
-    let validation: Option<Vec<MetricsTable>> = run_dirs
-        .iter()
-        .map(|d| {
-            let path = d.as_ref().join("validation.csv");
-            path.exists().then(|| MetricsTable::read(&path))
+        .map(|(_, dirs)| {
+            dirs.iter()
+                .map(|d| MetricsTable::read(&d.join("metrics.csv")))
+                .collect()
         })
-        .collect::<Option<anyhow::Result<_>>>()
-        .transpose()?;
-    register_plot_font()?;
+        .collect::<anyhow::Result<_>>()?;
+    // Validation success, where every run of a group has one.
+    let validation: Vec<Option<Vec<MetricsTable>>> = groups
+        .iter()
+        .map(|(_, dirs)| {
+            dirs.iter()
+                .map(|d| {
+                    let path = d.join("validation.csv");
+                    path.exists().then(|| MetricsTable::read(&path))
+                })
+                .collect::<Option<anyhow::Result<_>>>()
+                .transpose()
+        })
+        .collect::<anyhow::Result<_>>()?;
+    actor::tools::font::register_plot_font()?;
     let root = BitMapBackend::new(out, (900, 760)).into_drawing_area();
     root.fill(&WHITE)?;
     let panels = root.split_evenly((2, 1));
-    let title = format!(
-        "{} run{}",
-        tables.len(),
-        if tables.len() == 1 {
-            ""
-        } else {
-            "s: mean, min-max band"
-        }
-    );
+    let runs: usize = tables.iter().map(Vec::len).sum();
+    let title = if runs == 1 {
+        "1 run".to_string()
+    } else {
+        format!("{runs} runs: mean, min-max band")
+    };
+    let labelled = groups.len() > 1 || !groups[0].0.is_empty();
     for (area, (column, label)) in panels.iter().zip([
         ("mean_return", "average episodic return"),
         ("success_rate", "success rate"),
     ]) {
-        let b = band(&tables.iter().collect::<Vec<_>>(), column)?;
-        let x_max = tables[0]
-            .column("transitions")?
-            .last()
-            .copied()
-            .unwrap_or(1.0)
-            .max(1.0);
+        let bands: Vec<Band> = tables
+            .iter()
+            .map(|t| band(&t.iter().collect::<Vec<_>>(), column))
+            .collect::<anyhow::Result<_>>()?;
+        let x_max = tables
+            .iter()
+            .flat_map(|t| {
+                t.iter()
+                    .filter_map(|m| m.column("transitions").ok()?.last().copied())
+            })
+            .fold(1.0, f64::max);
         let (mut y_min, mut y_max) = (
-            b.lo.iter().cloned().fold(f64::MAX, f64::min),
-            b.hi.iter().cloned().fold(f64::MIN, f64::max),
+            bands
+                .iter()
+                .flat_map(|b| b.lo.iter().cloned())
+                .fold(f64::MAX, f64::min),
+            bands
+                .iter()
+                .flat_map(|b| b.hi.iter().cloned())
+                .fold(f64::MIN, f64::max),
         );
-        let empty = if b.x.is_empty() {
-            ", no episode finished yet"
-        } else {
-            ""
-        };
-        if b.x.is_empty() {
+        let empty = bands.iter().all(|b| b.x.is_empty());
+        if empty {
             (y_min, y_max) = (0.0, 1.0);
         }
         if column == "success_rate" {
@@ -127,43 +151,73 @@ pub fn plot_runs(run_dirs: &[impl AsRef<Path>], out: &Path) -> anyhow::Result<()
         } else if y_max - y_min < 1e-9 {
             (y_min, y_max) = (y_min - 1.0, y_max + 1.0);
         }
+        // Headroom above the curves for the legend, so that it covers none.
+        let legend_room = 0.28 * (y_max - y_min);
+        let caption = format!(
+            "{label} ({title}{})",
+            if empty { ", no episode finished yet" } else { "" }
+        );
         let mut chart = ChartBuilder::on(area)
-            .caption(format!("{label} ({title}{empty})"), ("sans-serif", 18))
+            .caption(caption, ("sans-serif", 18))
             .margin(12)
             .x_label_area_size(36)
             .y_label_area_size(56)
-            .build_cartesian_2d(0.0..x_max, y_min..y_max)
+            .build_cartesian_2d(0.0..x_max, y_min..y_max + legend_room)
             .context("cannot lay out the chart")?;
         chart
             .configure_mesh()
             .x_desc("transitions")
             .y_desc(label)
+            .x_label_formatter(&|x| si(*x))
+            .y_label_formatter(&|y| {
+                if *y > y_max + 1e-9 {
+                    String::new()
+                } else {
+                    format!("{y:.1}")
+                }
+            })
             .label_style(("sans-serif", 13))
             .draw()?;
-        let upper = b.x.iter().zip(&b.hi).map(|(&x, &y)| (x, y));
-        let lower = b.x.iter().zip(&b.lo).rev().map(|(&x, &y)| (x, y));
-        chart.draw_series(std::iter::once(Polygon::new(
-            upper.chain(lower).collect::<Vec<_>>(),
-            BLUE.mix(0.18),
-        )))?;
-        let training = chart.draw_series(LineSeries::new(
-            b.x.iter().cloned().zip(b.mean.iter().cloned()),
-            BLUE.stroke_width(2),
-        ))?;
-        if let (Some(tables), "success_rate") = (&validation, column) {
-            training.label("training: last 100 episodes, sampled actions");
-            training.legend(|(x, y)| PathElement::new([(x, y), (x + 18, y)], BLUE.stroke_width(2)));
-            let v = band(&tables.iter().collect::<Vec<_>>(), column)?;
-            let orange = PALETTE[1];
-            let points: Vec<(f64, f64)> = v.x.iter().cloned().zip(v.mean.iter().cloned()).collect();
-            chart
-                .draw_series(LineSeries::new(points.clone(), orange.stroke_width(1)))?
-                .label("validation: deterministic, validation scenes")
-                .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], orange.stroke_width(2)));
-            chart.draw_series(points.into_iter().map(|p| Circle::new(p, 3, orange.filled())))?;
+        let mut has_legend = false;
+        for (g, ((name, _), b)) in groups.iter().zip(&bands).enumerate() {
+            let colour = PALETTE[(2 * g) % PALETTE.len()];
+            let upper = b.x.iter().zip(&b.hi).map(|(&x, &y)| (x, y));
+            let lower = b.x.iter().zip(&b.lo).rev().map(|(&x, &y)| (x, y));
+            chart.draw_series(std::iter::once(Polygon::new(
+                upper.chain(lower).collect::<Vec<_>>(),
+                colour.mix(0.18),
+            )))?;
+            let training = chart.draw_series(LineSeries::new(
+                b.x.iter().cloned().zip(b.mean.iter().cloned()),
+                colour.stroke_width(2),
+            ))?;
+            let prefix = if name.is_empty() {
+                String::new()
+            } else {
+                format!("{name}: ")
+            };
+            let validated = validation[g].as_ref().filter(|_| column == "success_rate");
+            if labelled || validated.is_some() {
+                training
+                    .label(format!("{prefix}training, last 100 episodes, sampled actions"))
+                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], colour.stroke_width(2)));
+                has_legend = true;
+            }
+            if let Some(tables) = validated {
+                let v = band(&tables.iter().collect::<Vec<_>>(), column)?;
+                let other = PALETTE[(2 * g + 1) % PALETTE.len()];
+                let points: Vec<(f64, f64)> = v.x.iter().cloned().zip(v.mean.iter().cloned()).collect();
+                chart
+                    .draw_series(LineSeries::new(points.clone(), other.stroke_width(1)))?
+                    .label(format!("{prefix}validation, deterministic, validation scenes"))
+                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], other.stroke_width(2)));
+                chart.draw_series(points.into_iter().map(|p| Circle::new(p, 3, other.filled())))?;
+            }
+        }
+        if has_legend {
             chart
                 .configure_series_labels()
-                .position(SeriesLabelPosition::LowerRight)
+                .position(SeriesLabelPosition::UpperLeft)
                 .background_style(WHITE.mix(0.85))
                 .border_style(BLACK.mix(0.3))
                 .label_font(("sans-serif", 13))
@@ -173,4 +227,18 @@ pub fn plot_runs(run_dirs: &[impl AsRef<Path>], out: &Path) -> anyhow::Result<()
     root.present()
         .with_context(|| format!("cannot write {}", out.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counts_read_as_people_write_them() {
+        assert_eq!(si(5_000_000.0), "5M");
+        assert_eq!(si(24_576_000.0), "24.6M");
+        assert_eq!(si(250_000.0), "250k");
+        assert_eq!(si(800.0), "800");
+        assert_eq!(si(0.0), "0");
+    }
 }

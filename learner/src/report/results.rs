@@ -126,7 +126,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
     experiments.sort_by(|a, b| a.info.name.cmp(&b.info.name));
     let apf = read_transfer(&dir.join("apf.json")).ok();
     std::fs::create_dir_all(plots)?;
-    super::plot::register_plot_font()?;
+    actor::tools::font::register_plot_font()?;
     let rel = |p: &Path| -> String {
         let base = out.parent().unwrap_or(Path::new("."));
         p.strip_prefix(base).unwrap_or(p).display().to_string()
@@ -594,6 +594,7 @@ fn curves_png(out: &Path, title: &str, series: &[(String, Vec<&MetricsTable>)]) 
         chart
             .configure_mesh()
             .x_desc("transitions")
+            .x_label_formatter(&|x| crate::report::plot::si(*x))
             .y_desc(label)
             .label_style(("sans-serif", 12))
             .draw()?;

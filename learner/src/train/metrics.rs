@@ -117,6 +117,24 @@ impl IterationMetrics {
         }
     }
 
+    /// The mean return of the window, `-` before the first episode ends.
+    pub fn return_text(&self) -> String {
+        if self.mean_return.is_nan() {
+            "-".into()
+        } else {
+            format!("{:.2}", self.mean_return)
+        }
+    }
+
+    /// The success rate of the window in percent, `-` before the first episode ends.
+    pub fn success_text(&self) -> String {
+        if self.success_rate.is_nan() {
+            "-".into()
+        } else {
+            format!("{:.0}%", 100.0 * self.success_rate)
+        }
+    }
+
     /// The CSV row.
     pub fn csv(&self) -> String {
         let u = &self.update;
@@ -162,13 +180,13 @@ impl IterationMetrics {
     pub fn summary(&self) -> String {
         let u = &self.update;
         format!(
-            "iteration {}: {} transitions, {} episodes, return {:.2}, success {:.0}%, kl {:.5}, clip {:.3}, \
+            "iteration {}: {} transitions, {} episodes, return {}, success {}, kl {:.5}, clip {:.3}, \
              pg {:.4}, vf {:.4}, ev {:.3}, epochs {} ({} minibatches{}), {:.0} transitions/s",
             self.iteration,
             self.transitions,
             self.episodes,
-            self.mean_return,
-            100.0 * self.success_rate,
+            self.return_text(),
+            self.success_text(),
             u.approx_kl,
             u.clip_fraction,
             u.policy_loss,

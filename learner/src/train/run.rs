@@ -23,11 +23,13 @@ use super::checkpoint::{
     copy_into_place, latest_checkpoint, newest_resumable, numbered_checkpoint, staging, Run,
 };
 use super::lock::RunLock;
-use super::metrics::{IterationMetrics, MetricsFile};
+use super::metrics::{IterationMetrics, MetricsFile, COLUMNS};
 use super::stop::{self, Interrupted};
+use super::tensorboard::EventWriter;
 use super::validation::{best_checkpoint, Validator};
 use crate::ppo;
 use crate::ppo::rollout::{explained_variance, RolloutBuffer};
+use crate::report::run_page::write_run_page;
 use crate::source::TransitionSource;
 
 /// Episodes in the moving window of the reported return and success rate.
@@ -122,6 +124,17 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
     let (_lock, mut run) = open_run(config, source, opts)?;
     stop::install()?;
     let mut metrics = MetricsFile::open(&dir.join("metrics.csv"), run.state.iteration)?;
+    let mut events = EventWriter::create(dir)?;
+    events.text(
+        run.state.transitions,
+        "config",
+        &format!(
+            "Seed {}, config {}:\n\n```toml\n{}```",
+            config.run.seed,
+            opts.config_source,
+            config.to_toml()
+        ),
+    )?;
     let mut validator = Validator::open(config, dir, run.state.iteration)?;
     let mut log = std::fs::OpenOptions::new()
         .create(true)
@@ -152,7 +165,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         ProgressBar::hidden()
     };
     bar.set_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} it  {msg}  [{elapsed} < {eta}]")
+        ProgressStyle::with_template("{bar:30} {pos}/{len} it  {msg}  [{elapsed}, ETA {eta}]")
             .expect("a valid template"),
     );
     bar.set_position(run.state.iteration as u64);
@@ -223,13 +236,20 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
             collected.transport.clone(),
         );
         metrics.append(&row)?;
+        let csv = row.csv();
+        let values: Vec<(String, f32)> = COLUMNS
+            .iter()
+            .zip(csv.split(','))
+            .map(|(c, v)| (format!("train/{c}"), v.parse().unwrap_or(f32::NAN)))
+            .collect();
+        events.scalars(row.transitions, values.iter().map(|(t, v)| (t.as_str(), *v)))?;
         writeln!(log, "{}", row.summary())?;
         bar.set_position(s.iteration as u64);
         bar.set_message(format!(
-            "{:.0} tr/s  return {:.1}  success {:.0}%",
+            "{:.0} transitions/s, return {}, success {}",
             row.transitions_per_s,
-            row.mean_return,
-            100.0 * row.success_rate
+            row.return_text(),
+            row.success_text()
         ));
         if !opts.progress {
             actor::say!("{}", row.summary());
@@ -247,11 +267,19 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         // This iteration's checkpoint once serialised (as the new best), so
         // that the numbered one below is a copy of it, not a second encoding.
         let mut saved_best = false;
+        let mut validated = false;
         // Before the checkpoint: a checkpoint after iteration k implies that
         // its validation is in validation.csv (a resume redoes both otherwise).
         if let Some(v) = validator.as_mut().filter(|v| v.is_due(iteration, total)) {
             let started = Instant::now();
             let done = v.validate(&run.model, iteration, run.state.transitions)?;
+            events.scalars(
+                run.state.transitions,
+                [
+                    ("validation/success_rate", done.row.success_rate as f32),
+                    ("validation/mean_return", done.row.mean_return as f32),
+                ],
+            )?;
             if done.is_best {
                 run.state.source = source.save_state()?;
                 run.save(&best_checkpoint(dir))?;
@@ -280,6 +308,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
             } else {
                 actor::say!("{note}");
             }
+            validated = true;
         }
         let stopping = stop::requested();
         if iteration % config.run.checkpoint_every == 0 || iteration == last || stopping {
@@ -292,6 +321,16 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
             }
             copy_into_place(&numbered, &latest_checkpoint(dir))?;
             checkpointed = iteration;
+        }
+        // The run page shows the run live, after each validation and its
+        // checkpoint; a page that cannot be drawn is said, and training goes on.
+        if validated {
+            if let Err(e) = write_run_page(dir) {
+                actor::say!(
+                    "learner: cannot write {}: {e:#}",
+                    dir.join("report.html").display()
+                );
+            }
         }
         if stopping {
             break;
