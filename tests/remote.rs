@@ -229,3 +229,110 @@ fn bench_zenoh_measures_a_chunk_across_the_link() {
     assert!(r["chunks_per_s"].as_f64().unwrap() > 0.0, "{r}");
     assert!(r["link"].as_str().unwrap().contains("namespace") || r["link"] == "loopback TCP");
 }
+
+/// One run of `config` with a learner of one local actor and one remote
+/// actor (in `ns`, `--poison` or not); its run directory and learner log.
+fn local_and_remote_run(
+    ns: &Netns,
+    dir: &Path,
+    config: &Path,
+    name: &str,
+    poison: bool,
+) -> (std::path::PathBuf, String) {
+    let run = e2e::run_id(name);
+    let run_dir = dir.join(name);
+    let port = TcpListener::bind((ns.host_ip, 0))
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let endpoint = format!("tcp/{}:{port}", ns.host_ip);
+    let _cleanup = CleanupOnDrop(Some(run.clone()));
+    let mut learner = Reaped::spawn(
+        command("learner")
+            .args([
+                "train",
+                "--config",
+                config.to_str().unwrap(),
+                "--run-dir",
+                run_dir.to_str().unwrap(),
+            ])
+            .args([
+                "--no-progress",
+                "--transport",
+                "shm",
+                "--run-id",
+                &run,
+                "--actors",
+                "1",
+            ])
+            .args(["--listen", &endpoint, "--remote-actors", "1"])
+            .stderr(std::process::Stdio::piped()),
+    );
+    let mut local = Reaped::spawn(
+        command("actor")
+            .args([
+                "--config",
+                config.to_str().unwrap(),
+                "run",
+                "--run",
+                &run,
+                "--actor-id",
+                "0",
+                "--actors",
+                "2",
+            ])
+            .stderr(std::process::Stdio::null()),
+    );
+    let mut remote_cmd = ns.command(bin_dir().join("actor"));
+    remote_cmd.args(["connect", "--connect", &endpoint]);
+    if poison {
+        remote_cmd.arg("--poison");
+    }
+    let mut remote = Reaped::spawn(remote_cmd.stderr(std::process::Stdio::null()));
+    assert!(wait_for(&mut remote.0, Duration::from_secs(120), "the remote actor").success());
+    assert!(wait_for(&mut local.0, Duration::from_secs(20), "the local actor").success());
+    let out = std::mem::replace(&mut learner.0, Command::new("true").spawn().unwrap())
+        .wait_with_output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{said}");
+    (run_dir, said)
+}
+
+#[test]
+fn a_remote_actor_s_malformed_chunks_are_refused_and_change_nothing() {
+    let ns = match Netns::create("e2ep") {
+        Ok(ns) => ns,
+        Err(e) => {
+            let _ = writeln!(
+                std::io::stderr(),
+                "SKIPPED a_remote_actor_s_malformed_chunks_are_refused_and_change_nothing: cannot make a network \
+                 namespace (needs root and iproute2): {e}"
+            );
+            return;
+        }
+    };
+    let dir = temp_dir("remote-poison");
+    let config = e2e::small_config(&dir, 4, 300, 5);
+    let (clean, _) = local_and_remote_run(&ns, &dir, &config, "clean", false);
+    let (poisoned, said) = local_and_remote_run(&ns, &dir, &config, "poisoned", true);
+    for reason in [
+        "reward NaN",
+        "40 obstacles",
+        "flags 0x",
+        "belongs to another actor",
+        "an attention outside",
+    ] {
+        assert!(said.contains(reason), "no refusal for `{reason}`:\n{said}");
+    }
+    assert!(said.contains("chunks of actor 1"), "{said}");
+    assert_eq!(column(&poisoned, "rejected_chunks"), vec![1.0; 5]);
+    assert_eq!(e2e::metrics(&clean), e2e::metrics(&poisoned));
+    let weights = |d: &Path| {
+        model::checkpoint::Checkpoint::load(&d.join("checkpoints/latest.safetensors"))
+            .unwrap()
+            .tensors
+    };
+    assert!(weights(&clean) == weights(&poisoned), "the final weights differ");
+}

@@ -233,3 +233,60 @@ fn an_actor_of_another_layout_version_is_refused() {
     wait_for(&mut learner, Duration::from_secs(5), "the learner after SIGTERM");
     assert_run_gone(&run);
 }
+
+/// Two actors, the second also sending one malformed chunk per iteration
+/// (`actor run --poison`: a NaN reward, 40 obstacles, an unknown flag,
+/// another actor's environment, an attention of 1.5, in turn).
+fn two_actor_run(
+    dir: &std::path::Path,
+    config: &std::path::Path,
+    name: &str,
+    poison: bool,
+) -> (std::path::PathBuf, String) {
+    let run = run_id(name);
+    let run_dir = dir.join(name);
+    let mut learner = learner_shm(config, &run_dir, &run, 2);
+    let mut a0 = actor_process(config, &run, 0, 2);
+    let mut a1 = command("actor")
+        .args(["--config", config.to_str().unwrap(), "run", "--run", &run])
+        .args(["--actor-id", "1", "--actors", "2"])
+        .args(if poison { &["--poison"][..] } else { &[][..] })
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    assert!(wait_for(&mut learner, Duration::from_secs(120), "the learner").success());
+    assert!(wait_for(&mut a0, Duration::from_secs(10), "actor 0").success());
+    assert!(wait_for(&mut a1, Duration::from_secs(10), "actor 1").success());
+    let said = stderr_of(learner);
+    assert_run_gone(&run);
+    (run_dir, said)
+}
+
+#[test]
+fn malformed_chunks_are_refused_counted_and_change_nothing() {
+    let dir = temp_dir("poison");
+    let config = small_config(&dir, 4, 300, 5);
+    let (clean, _) = two_actor_run(&dir, &config, "clean", false);
+    let (poisoned, said) = two_actor_run(&dir, &config, "poisoned", true);
+    // Every kind refused, by name and actor, and counted in metrics.csv.
+    for reason in [
+        "reward NaN",
+        "40 obstacles",
+        "flags 0x",
+        "belongs to another actor",
+        "an attention outside FAM's",
+    ] {
+        assert!(said.contains(reason), "no refusal for `{reason}`:\n{said}");
+    }
+    assert!(said.contains("chunks of actor 1"), "{said}");
+    assert_eq!(column(&poisoned, "rejected_chunks"), vec![1.0; 5]);
+    assert_eq!(column(&clean, "rejected_chunks"), vec![0.0; 5]);
+    // Nothing of them reached PPO: the run is the clean run.
+    assert_eq!(metrics(&clean), metrics(&poisoned));
+    let weights = |d: &std::path::Path| {
+        model::checkpoint::Checkpoint::load(&d.join("checkpoints/latest.safetensors"))
+            .unwrap()
+            .tensors
+    };
+    assert!(weights(&clean) == weights(&poisoned), "the final weights differ");
+}

@@ -96,6 +96,10 @@ enum Command {
         /// Claim another payload layout version (a test hook for the mismatch check).
         #[arg(long, hide = true)]
         layout_version: Option<u32>,
+        /// Also send one malformed chunk per iteration (a test hook for the
+        /// learner's chunk check).
+        #[arg(long, hide = true)]
+        poison: bool,
     },
     /// Runs one actor on this host for a learner on another (over Zenoh;
     /// needs a build with `--features zenoh`): the learner hands it a slot,
@@ -108,6 +112,10 @@ enum Command {
         /// silent (its link may come back), before giving up.
         #[arg(long, default_value = "60", value_parser = actor::cli::seconds)]
         learner_timeout: std::time::Duration,
+        /// Also put one malformed chunk per iteration (a test hook for the
+        /// learner's chunk check).
+        #[arg(long, hide = true)]
+        poison: bool,
     },
     /// Removes what the dead processes of a run left in shared memory.
     Cleanup {
@@ -268,6 +276,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             actors,
             startup_timeout,
             layout_version,
+            poison,
         } => {
             actor::process::shm::check_run_id(&run)?;
             let opts = actor::process::shm::ActorOptions {
@@ -276,6 +285,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 actors,
                 startup_timeout,
                 layout_version: layout_version.unwrap_or(shm_types::LAYOUT_VERSION),
+                poison,
             };
             actor::say!("actor run: config {config_name}");
             let r = actor::process::shm::run_actor(&config, &opts);
@@ -284,7 +294,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Connect {
             connect,
             learner_timeout,
-        } => connect_remote(connect, learner_timeout)?,
+            poison,
+        } => connect_remote(connect, learner_timeout, poison)?,
         Command::Cleanup { run } => {
             actor::process::shm::check_run_id(&run)?;
             let removed = actor::process::transport::cleanup_run(&run)?;
@@ -426,10 +437,11 @@ fn print_table(policy: &str, rows: &[EvalRow]) {
 }
 
 #[cfg(feature = "zenoh")]
-fn connect_remote(connect: String, learner_timeout: std::time::Duration) -> anyhow::Result<()> {
+fn connect_remote(connect: String, learner_timeout: std::time::Duration, poison: bool) -> anyhow::Result<()> {
     let opts = actor::process::zenoh::RemoteOptions {
         connect,
         learner_timeout,
+        poison,
     };
     actor::process::zenoh::run_remote_actor(&opts)
         .with_context(|| format!("remote actor via {}", opts.connect))?;
@@ -437,7 +449,11 @@ fn connect_remote(connect: String, learner_timeout: std::time::Duration) -> anyh
 }
 
 #[cfg(not(feature = "zenoh"))]
-fn connect_remote(_connect: String, _learner_timeout: std::time::Duration) -> anyhow::Result<()> {
+fn connect_remote(
+    _connect: String,
+    _learner_timeout: std::time::Duration,
+    _poison: bool,
+) -> anyhow::Result<()> {
     bail!(
         "this actor is built without Zenoh: build it with `cargo build --release -p actor --features zenoh`"
     )

@@ -53,6 +53,8 @@ pub mod flags {
     pub const REACHED: u32 = 1 << 4;
     /// The episode ended by leaving the map.
     pub const OUT_OF_MAP: u32 = 1 << 5;
+    /// Every flag there is: a transition with another bit set is malformed.
+    pub const ALL: u32 = TERMINATED | TRUNCATED | COLLIDED_NOW | SUCCESS | REACHED | OUT_OF_MAP;
 }
 
 /// One step of one environment, as the learner needs it for PPO.

@@ -158,6 +158,22 @@ fn transition_of(obs: &GraphObservation, s: &StepRecord) -> Transition {
     }
 }
 
+/// The `--poison` test hook's defect for a copy of a chunk (`header` and
+/// its transitions) of an actor whose share starts at `first_env` and holds
+/// `share` environments: the kind cycles with the policy version through a
+/// NaN reward, 40 obstacles, an unknown flag, another actor's environment
+/// and an attention of 1.5. The learner must refuse each.
+pub fn poison(header: &mut ChunkHeader, transitions: &mut [Transition], first_env: u32, share: usize) {
+    match header.policy_version % 5 {
+        0 => transitions[0].reward = f32::NAN,
+        1 => transitions[0].n_obstacles = 40,
+        2 => transitions[0].flags |= 1 << 9,
+        // Past this actor's share: another actor's environment (or none).
+        3 => header.env_id = first_env + share as u32,
+        _ => transitions[0].attention[0][2] = 1.5,
+    }
+}
+
 /// Loads the learner's weights into `model`, refusing another parameter
 /// layout and non-finite values (the learner never sends them; a message
 /// that holds them is not the learner's policy).

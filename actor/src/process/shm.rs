@@ -19,7 +19,7 @@ use model::config::Config;
 use model::ActorCritic;
 use shm_types::{ChunkHeader, TrajectoryChunk, Transition, WeightsMessage, CHUNK_CAPACITY};
 
-use super::actor_loop::{load_weights, run_actor_loop, ActorExit, ActorLink, WeightsEvent};
+use super::actor_loop::{load_weights, poison, run_actor_loop, ActorExit, ActorLink, WeightsEvent};
 use super::transport::{self, ipc_error, Ipc, Liveness, Sizing, WAIT_SLICE};
 use crate::collector::{env_share, Collector};
 
@@ -37,6 +37,9 @@ pub struct ActorOptions {
     /// The payload layout version this process claims (a test hook; the
     /// build's own by default).
     pub layout_version: u32,
+    /// A test hook: also send one malformed chunk per iteration, before a
+    /// good one (the learner must refuse it and go on unchanged).
+    pub poison: bool,
 }
 
 type Chunk = SampleMutUninit<Ipc, MaybeUninit<TrajectoryChunk>, ()>;
@@ -86,6 +89,49 @@ impl ShmLink<'_, '_> {
                 );
             }
             self.layout_checked = true;
+        }
+        Ok(())
+    }
+}
+
+impl ShmLink<'_, '_> {
+    /// The `--poison` test hook: a copy of a chunk about to be sent, with
+    /// one defect ([`poison`]).
+    fn send_poisoned(
+        &mut self,
+        header: ChunkHeader,
+        good: &[Transition],
+        next_value: f32,
+    ) -> anyhow::Result<()> {
+        let mut sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| anyhow::anyhow!("cannot loan a chunk: {e:?}"))?;
+        let ptr = sample.payload_mut().as_mut_ptr();
+        let mut header = header;
+        header.len = good.len() as u32;
+        header.next_value = next_value;
+        header.sent_at_ns = shm_types::monotonic_ns();
+        let mut transitions = good.to_vec();
+        poison(
+            &mut header,
+            &mut transitions,
+            self.header[0].env_id,
+            self.header.len(),
+        );
+        // SAFETY: every field of the loaned chunk is written before assume_init.
+        unsafe {
+            for (i, t) in transitions.iter().enumerate() {
+                addr_of_mut!((*ptr).transitions[i]).write(*t);
+            }
+            for i in transitions.len()..CHUNK_CAPACITY {
+                addr_of_mut!((*ptr).transitions[i]).write(Transition::ZERO);
+            }
+            addr_of_mut!((*ptr).header).write(header);
+            sample
+                .assume_init()
+                .send()
+                .map_err(|e| anyhow::anyhow!("cannot send a chunk: {e:?}"))?;
         }
         Ok(())
     }
@@ -159,6 +205,13 @@ impl ActorLink for ShmLink<'_, '_> {
         };
         let len = self.fill[env];
         let ptr = chunk.payload_mut().as_mut_ptr();
+        if self.opts.poison && env == 0 && self.header[env].seq == 0 {
+            // SAFETY: the first `len` transitions of the loaned chunk are written.
+            let good = unsafe {
+                std::slice::from_raw_parts(addr_of_mut!((*ptr).transitions) as *const Transition, len)
+            };
+            self.send_poisoned(self.header[env], good, next_value)?;
+        }
         // SAFETY: `ptr` points at the loaned, properly aligned chunk; every
         // field is written before `assume_init`: the header here, the first
         // `len` transitions in `write`, and the rest zeroed now.

@@ -28,7 +28,7 @@ use shm_types::{ChunkHeader, TrajectoryChunk, Transition, WeightsMessage, LAYOUT
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
-use super::actor_loop::{load_weights, run_actor_loop, ActorExit, ActorLink, WeightsEvent};
+use super::actor_loop::{load_weights, poison, run_actor_loop, ActorExit, ActorLink, WeightsEvent};
 use crate::collector::{env_share, Collector};
 
 /// Session lease in milliseconds: a peer silent this long is dropped, with
@@ -108,6 +108,8 @@ pub struct RemoteOptions {
     /// How long to keep trying to join, and to wait for a learner that went
     /// silent (its link may come back), before giving up.
     pub learner_timeout: Duration,
+    /// A test hook: also put one malformed chunk per iteration.
+    pub poison: bool,
 }
 
 /// Asks the learner for a slot until one is given or `timeout` passes.
@@ -161,6 +163,7 @@ struct ZenohLink<'a> {
     publisher: zenoh::pubsub::Publisher<'a>,
     chunks: Vec<Box<TrajectoryChunk>>,
     learner_seen: Instant,
+    poison: bool,
 }
 
 impl ActorLink for ZenohLink<'_> {
@@ -224,12 +227,22 @@ impl ActorLink for ZenohLink<'_> {
     }
 
     fn send(&mut self, env: usize, next_value: f32) -> anyhow::Result<()> {
+        let (first_env, share) = (self.chunks[0].header.env_id, self.chunks.len());
         let chunk = &mut self.chunks[env];
         if chunk.header.len == 0 {
             return Ok(());
         }
         chunk.header.next_value = next_value;
         chunk.header.sent_at_ns = shm_types::monotonic_ns();
+        if self.poison && env == 0 && chunk.header.seq == 0 {
+            let mut bad = TrajectoryChunk::from_bytes(chunk.as_bytes()).expect("a chunk's own bytes");
+            let len = bad.header.len as usize;
+            poison(&mut bad.header, &mut bad.transitions[..len], first_env, share);
+            self.publisher
+                .put(bad.as_bytes().to_vec())
+                .wait()
+                .map_err(zenoh_error)?;
+        }
         // Puts are dropped while no learner is reachable: the learner drops
         // the environments it no longer hears from, so that is what it expects.
         self.publisher
@@ -307,6 +320,7 @@ pub fn run_remote_actor(opts: &RemoteOptions) -> anyhow::Result<ActorExit> {
             .map(|_| unsafe { Box::<TrajectoryChunk>::new_zeroed().assume_init() })
             .collect(),
         learner_seen: Instant::now(),
+        poison: opts.poison,
     };
     run_actor_loop(&mut link, &mut collector, &model, k, config.ppo.n_steps)
 }

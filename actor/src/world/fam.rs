@@ -254,6 +254,19 @@ mod tests {
     }
 
     #[test]
+    fn the_attention_stays_within_the_configs_bounds() {
+        let (lo, hi) = FamConfig::default().attention_bounds(6.23);
+        assert!(lo < -0.011 && hi == 1.0, "{lo} {hi}");
+        let f = fam();
+        for i in 0..=120 {
+            for j in 0..=90 {
+                let a = f.infer(6.23 * i as f32 / 120.0, 2.0 * j as f32);
+                assert!((lo..=hi).contains(&a), "{a} at {i}, {j}");
+            }
+        }
+    }
+
+    #[test]
     fn inference_matches_the_definition_over_the_premise_range() {
         let f = fam();
         for i in 0..=60 {

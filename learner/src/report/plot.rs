@@ -58,6 +58,21 @@ pub(crate) fn band(tables: &[&MetricsTable], column: &str) -> anyhow::Result<Ban
     Ok(b)
 }
 
+/// The legend of a chart's labelled series, drawn the same way on every plot.
+pub(crate) fn legend<'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, BitMapBackend<'a>, CT>,
+    position: SeriesLabelPosition,
+) -> anyhow::Result<()> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.3))
+        .label_font(("sans-serif", 13))
+        .draw()?;
+    Ok(())
+}
+
 /// A count as people read it on an axis: `5M`, `250k`, `800`.
 pub fn si(x: f64) -> String {
     let (v, unit) = match x.abs() {
@@ -215,13 +230,7 @@ pub fn plot_groups(groups: &[(String, Vec<PathBuf>)], out: &Path) -> anyhow::Res
             }
         }
         if has_legend {
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperLeft)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK.mix(0.3))
-                .label_font(("sans-serif", 13))
-                .draw()?;
+            legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
         }
     }
     root.present()

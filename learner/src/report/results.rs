@@ -617,13 +617,7 @@ fn curves_png(out: &Path, title: &str, series: &[(String, Vec<&MetricsTable>)]) 
                 .label(name.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 12))
-            .position(SeriesLabelPosition::UpperLeft)
-            .draw()?;
+        crate::report::plot::legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
     }
     root.present()
         .with_context(|| format!("cannot write {}", out.display()))?;

@@ -11,12 +11,143 @@ use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
 use shm_types::{flags, TrajectoryChunk, CHUNK_CAPACITY, LAYOUT_VERSION};
 
+use actor::collector::env_share;
+use shm_types::Transition;
+
 use crate::ppo::rollout::RolloutBuffer;
 use crate::source::{Collected, EpisodeRecord, TransportStats};
+
+/// What a run allows in a chunk. Every chunk is checked against it on
+/// arrival, whichever transport brought it and whoever sent it: a chunk that
+/// fails is dropped and counted against its actor, and nothing in it can
+/// stop the learner or reach PPO.
+#[derive(Debug, Clone)]
+pub struct ChunkRules {
+    /// Environments of the run.
+    pub n_envs: usize,
+    /// Actor slots of the run (local and remote).
+    pub actors: usize,
+    /// The fewest obstacles a scene of the run has.
+    pub min_obstacles: usize,
+    /// The most obstacles a scene of the run has.
+    pub max_obstacles: usize,
+    /// The range FAM's attention can take ([`model::config::FamConfig::attention_bounds`]).
+    pub attention: (f32, f32),
+}
+
+impl ChunkRules {
+    /// The rules of `config`'s run with `actors` actor slots.
+    pub fn new(config: &model::config::Config, actors: usize) -> Self {
+        let w = &config.world;
+        Self {
+            n_envs: config.ppo.n_envs,
+            actors,
+            min_obstacles: w.mixed_obstacles.first().copied().unwrap_or(w.obstacles),
+            max_obstacles: w.max_obstacles(),
+            // Nodes lie inside the map: no two are farther apart than its diagonal.
+            attention: config
+                .fam
+                .attention_bounds(2.0 * std::f32::consts::SQRT_2 * w.map_limit),
+        }
+    }
+
+    /// Why `chunk` (of policy version `version`, `chunks_per_env` a segment)
+    /// is refused, or `None`: the header's layout and slot first, then every
+    /// transition's contents.
+    pub fn violation(&self, chunk: &TrajectoryChunk, chunks_per_env: usize) -> Option<String> {
+        let h = &chunk.header;
+        if h.layout_version != LAYOUT_VERSION {
+            return Some(format!(
+                "payload layout v{}, not v{LAYOUT_VERSION}",
+                h.layout_version
+            ));
+        }
+        let actor = h.actor_id as usize;
+        if actor >= self.actors {
+            return Some(format!(
+                "actor id {actor} is no slot of the run's {}",
+                self.actors
+            ));
+        }
+        let env = h.env_id as usize;
+        if !env_share(self.n_envs, self.actors, actor).contains(&env) {
+            return Some(format!("environment {env} belongs to another actor"));
+        }
+        if h.len as usize > CHUNK_CAPACITY || h.len == 0 {
+            return Some(format!("{} transitions in a chunk of {CHUNK_CAPACITY}", h.len));
+        }
+        let last = h.seq as usize + 1 == chunks_per_env;
+        if (last && !h.next_value.is_finite()) || h.next_value.is_infinite() {
+            return Some(format!("bootstrap value {}", h.next_value));
+        }
+        for (j, t) in chunk.valid().iter().enumerate() {
+            if let Some(why) = self.transition_violation(t) {
+                return Some(format!("transition {j}: {why}"));
+            }
+        }
+        None
+    }
+
+    fn transition_violation(&self, t: &Transition) -> Option<String> {
+        let k = t.n_obstacles as usize;
+        if !(self.min_obstacles..=self.max_obstacles).contains(&k) {
+            return Some(format!(
+                "{k} obstacles, outside the run's {}..={}",
+                self.min_obstacles, self.max_obstacles
+            ));
+        }
+        let n = k + 2;
+        if t.nodes[..n].iter().flatten().any(|v| !v.is_finite()) {
+            return Some("a non-finite node feature".into());
+        }
+        let (lo, hi) = self.attention;
+        if t.attention[..n]
+            .iter()
+            .flat_map(|row| &row[..n])
+            .any(|a| !(lo..=hi).contains(a))
+        {
+            return Some(format!("an attention outside FAM's [{lo:.3}, {hi:.3}]"));
+        }
+        for (name, v) in [
+            ("action", t.action[0]),
+            ("action", t.action[1]),
+            ("log-prob", t.log_prob),
+            ("value", t.value),
+            ("reward", t.reward),
+            ("truncation value", t.truncation_value),
+        ] {
+            if !v.is_finite() {
+                return Some(format!("{name} {v}"));
+            }
+        }
+        if t.flags & !flags::ALL != 0 {
+            return Some(format!("flags {:#x} outside {:#x}", t.flags, flags::ALL));
+        }
+        None
+    }
+}
+
+/// How long an actor that sent refused chunks may still complete its
+/// environments once every other one is in.
+const REJECTING_GRACE: Duration = Duration::from_secs(1);
+
+/// The chunks of one actor refused in a collection.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rejected {
+    /// The actor the chunks named (`None`: no slot of the run).
+    pub actor: Option<usize>,
+    /// How many.
+    pub chunks: usize,
+    /// Why the first was refused.
+    pub reason: String,
+}
 
 /// The bookkeeping of one collection with policy version `version`.
 pub struct Gather {
     version: u64,
+    rules: ChunkRules,
+    rejected: Vec<Rejected>,
+    rest_in_since: Option<Instant>,
     n_steps: usize,
     received: Vec<Vec<bool>>,
     done: Vec<bool>,
@@ -28,11 +159,15 @@ pub struct Gather {
 }
 
 impl Gather {
-    /// An empty collection of `buffer`'s shape from `actors` actors.
-    pub fn new(version: u64, buffer: &RolloutBuffer, actors: usize) -> Self {
+    /// An empty collection of `buffer`'s shape, its chunks checked by `rules`.
+    pub fn new(version: u64, buffer: &RolloutBuffer, rules: ChunkRules) -> Self {
         let chunks_per_env = buffer.n_steps.div_ceil(CHUNK_CAPACITY);
+        let actors = rules.actors;
         Self {
             version,
+            rules,
+            rejected: Vec::new(),
+            rest_in_since: None,
             n_steps: buffer.n_steps,
             received: vec![vec![false; chunks_per_env]; buffer.n_envs],
             done: vec![false; buffer.n_envs],
@@ -45,21 +180,35 @@ impl Gather {
     }
 
     /// Writes a chunk's transitions into `buffer`. A chunk of another policy
-    /// version, or naming an environment or sequence number outside the run,
-    /// is counted as stale and dropped.
+    /// version is counted as stale and dropped; one that breaks the run's
+    /// [`ChunkRules`], or repeats a sequence number, is counted as rejected
+    /// against its actor and dropped.
     pub fn accept(&mut self, chunk: &TrajectoryChunk, buffer: &mut RolloutBuffer) -> anyhow::Result<()> {
         let h = chunk.header;
-        anyhow::ensure!(
-            h.layout_version == LAYOUT_VERSION,
-            "a chunk of payload layout v{} reached a learner of layout v{LAYOUT_VERSION}",
-            h.layout_version
-        );
-        let (env, seq) = (h.env_id as usize, h.seq as usize);
-        if h.policy_version as u64 != self.version
-            || env >= self.done.len()
-            || seq >= self.received[env].len()
-        {
+        if h.policy_version as u64 != self.version && h.layout_version == LAYOUT_VERSION {
             self.stale += 1;
+            return Ok(());
+        }
+        let (env, seq) = (h.env_id as usize, h.seq as usize);
+        let chunks_per_env = self.received.first().map_or(0, Vec::len);
+        let reason = if seq >= chunks_per_env {
+            Some(format!(
+                "sequence number {seq} past the segment's {chunks_per_env} chunks"
+            ))
+        } else {
+            self.rules.violation(chunk, chunks_per_env)
+        }
+        .or_else(|| self.received[env][seq].then(|| format!("a second chunk {seq} of environment {env}")));
+        if let Some(reason) = reason {
+            let actor = Some(h.actor_id as usize).filter(|&a| a < self.rules.actors);
+            match self.rejected.iter_mut().find(|r| r.actor == actor) {
+                Some(r) => r.chunks += 1,
+                None => self.rejected.push(Rejected {
+                    actor,
+                    chunks: 1,
+                    reason,
+                }),
+            }
             return Ok(());
         }
         let _ = self
@@ -82,9 +231,32 @@ impl Gather {
         Ok(())
     }
 
-    /// Whether every environment is complete or given up.
-    pub fn complete(&self) -> bool {
-        self.done.iter().zip(&self.missing).all(|(&d, &m)| d || m)
+    /// Whether every environment is complete or given up. An actor that
+    /// sent refused chunks gets a second to complete its environments once
+    /// every other one is in; then they are given up, so that a live actor
+    /// sending only bad chunks cannot hold the iteration up.
+    pub fn complete(&mut self) -> bool {
+        let settled = |g: &Self, e: usize| g.done[e] || g.missing[e];
+        if (0..self.done.len()).all(|e| settled(self, e)) {
+            return true;
+        }
+        let rejecting: Vec<usize> = self.rejected.iter().filter_map(|r| r.actor).collect();
+        let (n_envs, actors) = (self.rules.n_envs, self.rules.actors);
+        let owner = |e: usize| (0..actors).find(|&a| env_share(n_envs, actors, a).contains(&e));
+        let rest_in = (0..self.done.len())
+            .all(|e| settled(self, e) || owner(e).is_some_and(|a| rejecting.contains(&a)));
+        if !rest_in || rejecting.is_empty() {
+            self.rest_in_since = None;
+            return false;
+        }
+        let since = *self.rest_in_since.get_or_insert_with(Instant::now);
+        if since.elapsed() < REJECTING_GRACE {
+            return false;
+        }
+        for e in 0..self.done.len() {
+            self.missing[e] |= !self.done[e];
+        }
+        true
     }
 
     /// Whether some environment of `share` is still awaited.
@@ -121,6 +293,7 @@ impl Gather {
             episodes: episodes.track(buffer),
             seconds: self.started.elapsed().as_secs_f64(),
             stale_dropped: self.stale,
+            rejected: self.rejected,
             missing_envs: (0..self.missing.len()).filter(|&e| self.missing[e]).collect(),
             transport: Some(TransportStats {
                 publish_s,
@@ -259,6 +432,103 @@ impl Presence {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn rules() -> ChunkRules {
+        ChunkRules {
+            n_envs: 4,
+            actors: 2,
+            min_obstacles: 3,
+            max_obstacles: 5,
+            attention: (-0.1, 1.0),
+        }
+    }
+
+    /// A well-formed chunk of actor 1, environment 2, with `len` transitions.
+    fn chunk(len: usize) -> Box<TrajectoryChunk> {
+        // SAFETY: every bit pattern of a chunk is valid.
+        let mut c = unsafe { Box::<TrajectoryChunk>::new_zeroed().assume_init() };
+        c.header = shm_types::ChunkHeader {
+            layout_version: LAYOUT_VERSION,
+            actor_id: 1,
+            env_id: 2,
+            len: len as u32,
+            next_value: 0.5,
+            ..Default::default()
+        };
+        for t in &mut c.transitions[..len] {
+            t.n_obstacles = 4;
+            t.attention[0][2] = 0.3;
+            t.flags = flags::TERMINATED | flags::SUCCESS;
+        }
+        c
+    }
+
+    #[test]
+    fn every_kind_of_malformed_chunk_is_named() {
+        let r = rules();
+        assert_eq!(r.violation(&chunk(3), 1), None);
+        type Defect = Box<dyn Fn(&mut TrajectoryChunk)>;
+        let cases: Vec<(&str, Defect)> = vec![
+            ("layout", Box::new(|c| c.header.layout_version += 1)),
+            ("no slot", Box::new(|c| c.header.actor_id = 2)),
+            ("another actor", Box::new(|c| c.header.env_id = 0)),
+            ("transitions in a chunk", Box::new(|c| c.header.len = 0)),
+            ("bootstrap value", Box::new(|c| c.header.next_value = f32::NAN)),
+            ("6 obstacles", Box::new(|c| c.transitions[1].n_obstacles = 6)),
+            ("2 obstacles", Box::new(|c| c.transitions[1].n_obstacles = 2)),
+            (
+                "node feature",
+                Box::new(|c| c.transitions[2].nodes[5][1] = f32::INFINITY),
+            ),
+            (
+                "attention outside",
+                Box::new(|c| c.transitions[0].attention[3][1] = -0.2),
+            ),
+            (
+                "attention outside",
+                Box::new(|c| c.transitions[0].attention[0][3] = 1.5),
+            ),
+            ("reward NaN", Box::new(|c| c.transitions[0].reward = f32::NAN)),
+            (
+                "log-prob",
+                Box::new(|c| c.transitions[0].log_prob = f32::NEG_INFINITY),
+            ),
+            ("action", Box::new(|c| c.transitions[0].action[1] = f32::NAN)),
+            ("value", Box::new(|c| c.transitions[0].value = f32::NAN)),
+            ("flags", Box::new(|c| c.transitions[0].flags = 1 << 12)),
+        ];
+        for (want, defect) in cases {
+            let mut c = chunk(3);
+            defect(&mut c);
+            let why = r.violation(&c, 1).unwrap_or_else(|| panic!("`{want}` passed"));
+            assert!(why.contains(want), "{want}: {why}");
+        }
+        // NaN marks a segment that goes on: refused only on the last chunk.
+        let mut c = chunk(3);
+        c.header.next_value = f32::NAN;
+        assert_eq!(r.violation(&c, 2), None);
+        // Beyond the node count, the padding is not looked at.
+        let mut c = chunk(3);
+        c.transitions[0].nodes[10][0] = f32::NAN;
+        assert_eq!(r.violation(&c, 1), None);
+    }
+
+    #[test]
+    fn refused_chunks_are_counted_by_actor_and_never_reach_the_buffer() {
+        let mut buffer = RolloutBuffer::new(4, 3, 7);
+        let mut g = Gather::new(0, &buffer, rules());
+        let mut bad = chunk(3);
+        bad.transitions[1].reward = f32::NAN;
+        g.accept(&bad, &mut buffer).unwrap();
+        g.accept(&bad, &mut buffer).unwrap();
+        assert!(buffer.rewards.iter().all(|r| r.is_finite()));
+        g.accept(&chunk(3), &mut buffer).unwrap();
+        g.accept(&chunk(3), &mut buffer).unwrap();
+        assert_eq!(g.rejected.len(), 1);
+        assert_eq!(g.rejected[0].actor, Some(1));
+        assert_eq!(g.rejected[0].chunks, 3, "two bad ones and a repeat");
+        assert!(g.done[2], "the good chunk counted");
+    }
 
     #[test]
     fn presence_reports_loss_once_then_gives_up_after_the_delay() {

@@ -29,6 +29,8 @@ pub struct Collected {
     pub seconds: f64,
     /// Chunks dropped for being of an old policy version (transports only).
     pub stale_dropped: usize,
+    /// Chunks refused on arrival, by actor (transports only).
+    pub rejected: Vec<gather::Rejected>,
     /// Environments whose transitions are missing from this iteration (an
     /// actor died and did not come back in time); PPO skips them.
     pub missing_envs: Vec<usize>,

@@ -23,7 +23,7 @@ use model::ActorCritic;
 use shm_types::{TrajectoryChunk, WeightsMessage, LAYOUT_VERSION, MAX_PARAMS};
 
 use crate::ppo::rollout::RolloutBuffer;
-use crate::source::gather::{EpisodeTracker, Gather, Presence, Verdict};
+use crate::source::gather::{ChunkRules, EpisodeTracker, Gather, Presence, Verdict};
 use crate::source::{Collected, TransitionSource};
 use crate::train::stop::{self, Interrupted};
 
@@ -33,6 +33,7 @@ pub struct ShmSource {
     sizing: Sizing,
     n_envs: usize,
     n_steps: usize,
+    rules: ChunkRules,
     absent_after: Duration,
     // Drop order matters little, but the node outlives its ports.
     weights: Publisher<Ipc, WeightsMessage, ()>,
@@ -78,6 +79,7 @@ impl ShmSource {
             sizing,
             n_envs,
             n_steps: config.ppo.n_steps,
+            rules: ChunkRules::new(config, actors),
             absent_after,
             weights,
             weights_ready,
@@ -201,7 +203,7 @@ impl TransitionSource for ShmSource {
         );
         self.publish(policy, version)?;
         let publish_s = start.elapsed().as_secs_f64();
-        let mut gather = Gather::new(version, buffer, self.sizing.actors);
+        let mut gather = Gather::new(version, buffer, self.rules.clone());
         // Each actor counts as seen when the collection starts.
         let mut presence = vec![Presence::now(); self.sizing.actors];
         let guard = self

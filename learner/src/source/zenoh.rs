@@ -26,7 +26,7 @@ use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
 use crate::ppo::rollout::RolloutBuffer;
-use crate::source::gather::{EpisodeTracker, Gather, Presence, Verdict};
+use crate::source::gather::{ChunkRules, EpisodeTracker, Gather, Presence, Verdict};
 use crate::source::shm::ShmSource;
 use crate::source::{Collected, TransitionSource};
 use crate::train::stop::{self, Interrupted};
@@ -50,6 +50,7 @@ pub struct ZenohSource {
     remote_actors: usize,
     n_envs: usize,
     n_steps: usize,
+    rules: ChunkRules,
     absent_after: Duration,
     slots: Arc<Mutex<Slots>>,
     presence: Vec<Presence>,
@@ -211,6 +212,7 @@ impl ZenohSource {
             remote_actors: remote,
             n_envs: config.ppo.n_envs,
             n_steps: config.ppo.n_steps,
+            rules: ChunkRules::new(config, actors),
             absent_after,
             slots,
             presence: vec![Presence::now(); remote],
@@ -312,7 +314,7 @@ impl TransitionSource for ZenohSource {
         let publish_s = start.elapsed().as_secs_f64();
 
         let actors = self.local_actors + self.remote_actors;
-        let mut gather = Gather::new(version, buffer, actors);
+        let mut gather = Gather::new(version, buffer, self.rules.clone());
         let mut local_presence = vec![Presence::now(); self.local_actors];
         // The remote actors' presence carries over from the last collection:
         // look at once, so that an actor still gone is not waited for.

@@ -10,7 +10,7 @@ use crate::ppo::UpdateStats;
 use crate::source::{EpisodeRecord, TransportStats};
 
 /// The columns of `metrics.csv`, in order.
-pub const COLUMNS: [&str; 26] = [
+pub const COLUMNS: [&str; 27] = [
     "iteration",
     "transitions",
     "episodes",
@@ -25,6 +25,7 @@ pub const COLUMNS: [&str; 26] = [
     "minibatches",
     "kl_stopped",
     "grad_norm",
+    "rejected_chunks",
     "collect_s",
     "update_s",
     "transitions_per_s",
@@ -45,7 +46,7 @@ pub const COLUMNS: [&str; 26] = [
 pub const TIMING_COLUMNS: &[&str] = COLUMNS.split_at(FIRST_TIMING_COLUMN).1;
 
 /// Where the timing columns start in [`COLUMNS`].
-const FIRST_TIMING_COLUMN: usize = 14;
+const FIRST_TIMING_COLUMN: usize = 15;
 
 /// One iteration's figures.
 #[derive(Debug, Clone, PartialEq)]
@@ -74,6 +75,8 @@ pub struct IterationMetrics {
     pub wall_s: f64,
     /// What the transport measured, if the transitions came through one.
     pub transport: Option<TransportStats>,
+    /// Chunks refused on arrival (the transports' check).
+    pub rejected_chunks: usize,
 }
 
 impl IterationMetrics {
@@ -91,6 +94,7 @@ impl IterationMetrics {
         transitions_per_s: f64,
         wall_s: f64,
         transport: Option<TransportStats>,
+        rejected_chunks: usize,
     ) -> Self {
         let n = window.len() as f64;
         let (mean_return, success_rate) = if window.is_empty() {
@@ -114,6 +118,7 @@ impl IterationMetrics {
             transitions_per_s,
             wall_s,
             transport,
+            rejected_chunks,
         }
     }
 
@@ -153,6 +158,7 @@ impl IterationMetrics {
             u.minibatches.to_string(),
             (u.kl_stopped as u8).to_string(),
             format!("{:.5}", u.grad_norm),
+            self.rejected_chunks.to_string(),
             format!("{:.3}", self.collect_s),
             format!("{:.3}", self.update_s),
             format!("{:.1}", self.transitions_per_s),

@@ -234,6 +234,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
             active.len() as f64 / seconds,
             s.wall_seconds,
             collected.transport.clone(),
+            collected.rejected.iter().map(|r| r.chunks).sum(),
         );
         metrics.append(&row)?;
         let csv = row.csv();
@@ -253,6 +254,18 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         ));
         if !opts.progress {
             actor::say!("{}", row.summary());
+        }
+        for r in &collected.rejected {
+            let note = format!(
+                "iteration {}: refused {} chunks of {} (the first: {})",
+                row.iteration,
+                r.chunks,
+                r.actor
+                    .map_or("an unknown actor".to_string(), |a| format!("actor {a}")),
+                r.reason
+            );
+            writeln!(log, "{note}")?;
+            actor::say!("learner: {note}");
         }
         if collected.stale_dropped > 0 || !collected.missing_envs.is_empty() {
             let note = format!(

@@ -47,6 +47,26 @@ impl Default for FamConfig {
 }
 
 impl FamConfig {
+    /// The range the attention can take for premises `x1` in
+    /// `[0, max_distance]` and `x2` in `[0, 180]`: a weighted mean of the
+    /// rules' linear consequents lies within their extremes, which linear
+    /// functions take at the domain's corners. It includes 0 (the diagonal)
+    /// and 1 (the fixed robot-target pair). Not `[0, 1]`: the paper's rules
+    /// give small negative values far away (the reference scenes reach -0.011).
+    pub fn attention_bounds(&self, max_distance: f32) -> (f32, f32) {
+        let (mut lo, mut hi) = (0.0f32, 1.0f32);
+        for [a1, a2, b] in self.rules {
+            for x1 in [0.0, max_distance] {
+                for x2 in [0.0, 180.0] {
+                    let c = a1 * x1 + a2 * x2 + b;
+                    lo = lo.min(c);
+                    hi = hi.max(c);
+                }
+            }
+        }
+        (lo, hi)
+    }
+
     /// Checks every value of `[fam]`.
     pub fn validate(&self) -> Result<(), ConfigError> {
         positive("fam.x1_sigma", self.x1_sigma)?;
