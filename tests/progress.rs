@@ -13,12 +13,17 @@ fn tmux(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
-/// The iteration count the bar shows (`12/200 it`), if any.
+/// The iteration count the bar shows (`12/200 it`), if any. Lines printed
+/// beside the bar can leave an old copy of it higher up the screen: the
+/// largest count is the bar's.
 fn bar_position(screen: &str) -> Option<usize> {
-    screen.lines().find_map(|l| {
-        let at = l.find("/200 it")?;
-        l[..at].rsplit(|c: char| !c.is_ascii_digit()).next()?.parse().ok()
-    })
+    screen
+        .lines()
+        .filter_map(|l| {
+            let at = l.find("/200 it")?;
+            l[..at].rsplit(|c: char| !c.is_ascii_digit()).next()?.parse().ok()
+        })
+        .max()
 }
 
 #[test]
@@ -65,7 +70,7 @@ fn launch_shows_a_moving_progress_bar_on_a_terminal() {
     }
     tmux(&["kill-session", "-t", &session]);
     assert!(moved, "no moving bar on the screen:\n{screen}");
-    let bar = screen.lines().find(|l| l.contains("/200 it")).unwrap();
+    let bar = screen.lines().rfind(|l| l.contains("/200 it")).unwrap();
     assert!(bar.contains("transitions/s"), "{bar}");
     assert!(bar.contains("ETA"), "{bar}");
     std::fs::remove_dir_all(dir).unwrap();
