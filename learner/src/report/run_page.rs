@@ -14,7 +14,7 @@ use base64::Engine;
 use model::config::Config;
 
 use super::plot::plot_runs;
-use crate::train::checkpoint::{latest_checkpoint, numbered_checkpoint};
+use crate::train::checkpoint::{latest_checkpoint, numbered_checkpoint, write_into_place};
 use crate::train::metrics::MetricsTable;
 
 /// The page's path in a run directory.
@@ -108,9 +108,7 @@ pub fn write_run_page(run_dir: &Path) -> anyhow::Result<PathBuf> {
          document.body.setAttribute('data-pictures',ok?'loaded':'broken');});</script>\n</body></html>\n",
     );
     let path = report_path(run_dir);
-    let tmp = run_dir.join("report.html.tmp");
-    std::fs::write(&tmp, html)?;
-    std::fs::rename(&tmp, &path)?;
+    write_into_place(&path, html)?;
     Ok(path)
 }
 

@@ -179,6 +179,14 @@ pub(crate) fn staging(path: &Path) -> PathBuf {
     PathBuf::from(name)
 }
 
+/// Replaces `path` with `contents`, atomically: written under its staging
+/// name, then renamed into place.
+pub(crate) fn write_into_place(path: &Path, contents: impl AsRef<[u8]>) -> anyhow::Result<()> {
+    let tmp = staging(path);
+    std::fs::write(&tmp, contents).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot replace {}", path.display()))
+}
+
 /// Replaces `to` with a copy of `from`, atomically.
 pub(crate) fn copy_into_place(from: &Path, to: &Path) -> std::io::Result<()> {
     let tmp = staging(to);

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 
-use super::checkpoint::staging;
+use super::checkpoint::write_into_place;
 
 /// A run's CSV file, open for appending rows.
 pub struct RowLog {
@@ -43,9 +43,7 @@ impl RowLog {
                 text.push_str(line);
                 text.push('\n');
             }
-            let tmp = staging(path);
-            std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
-            std::fs::rename(&tmp, path).with_context(|| format!("cannot replace {}", path.display()))?;
+            write_into_place(path, text)?;
         }
         let file = OpenOptions::new()
             .append(true)
@@ -99,6 +97,7 @@ fn kept_rows(text: &str, header: &str, start: usize) -> anyhow::Result<(Vec<Stri
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::train::checkpoint::staging;
 
     fn scratch(name: &str) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("row-log-{name}-{}", std::process::id()));

@@ -20,7 +20,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use model::config::Config;
 
 use super::checkpoint::{
-    copy_into_place, latest_checkpoint, newest_resumable, numbered_checkpoint, staging, Run,
+    copy_into_place, latest_checkpoint, newest_resumable, numbered_checkpoint, write_into_place, Run,
 };
 use super::lock::RunLock;
 use super::metrics::{IterationMetrics, MetricsFile, COLUMNS};
@@ -107,9 +107,7 @@ fn open_run(
             dir.display()
         );
     }
-    let tmp = staging(&config_path);
-    std::fs::write(&tmp, config.to_toml())?;
-    std::fs::rename(&tmp, &config_path)?;
+    write_into_place(&config_path, config.to_toml())?;
     Ok((lock, Run::fresh(config, source)?))
 }
 
