@@ -86,7 +86,8 @@ stop_all() {
   stopping=1
   for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
 }
-trap stop_all INT TERM
+# A hang-up (the terminal closed) stops the run as Ctrl-C does.
+trap stop_all INT TERM HUP
 
 # A progress bar on a terminal; the log lines otherwise.
 progress=(--no-progress)
@@ -99,7 +100,7 @@ pids+=("$learner")
 # Each actor runs in a loop that restarts it after a crash, while the learner lives.
 for ((k = 0; k < actors; k++)); do
   (
-    trap 'kill -TERM "$child" 2>/dev/null; wait "$child"; exit 0' TERM INT
+    trap 'kill -TERM "$child" 2>/dev/null; wait "$child"; exit 0' TERM INT HUP
     while :; do
       "$bin/actor" --config "$config" run --run "$run_id" --actor-id "$k" --actors "$total" &
       child=$!

@@ -1,12 +1,21 @@
 //! `scripts/launch.sh` in a terminal, as a new user runs it: driven in tmux,
 //! its screen shows a progress bar that moves, with the iterations, the
-//! transitions per second and an ETA. Piped, it prints log lines, with `-`
-//! where no episode has ended yet.
+//! transitions per second and an ETA; closing the terminal stops the run as
+//! Ctrl-C does. Piped, it prints log lines, with `-` where no episode has
+//! ended yet.
 
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use e2e::{bin_dir, root, temp_dir};
+use e2e::{assert_run_gone, bin_dir, metrics, root, small_config, temp_dir, wait_until};
+
+fn tmux_missing() -> bool {
+    let missing = Command::new("tmux").arg("-V").output().is_err();
+    if missing {
+        eprintln!("skipped: tmux is not installed (apt-get install tmux; .ci/run installs it)");
+    }
+    missing
+}
 
 fn tmux(args: &[&str]) -> String {
     let out = Command::new("tmux").args(args).output().expect("tmux runs");
@@ -28,8 +37,7 @@ fn bar_position(screen: &str) -> Option<usize> {
 
 #[test]
 fn launch_shows_a_moving_progress_bar_on_a_terminal() {
-    if Command::new("tmux").arg("-V").output().is_err() {
-        eprintln!("skipped: tmux is not installed (apt-get install tmux; .ci/run installs it)");
+    if tmux_missing() {
         return;
     }
     let dir = temp_dir("progress");
@@ -73,6 +81,90 @@ fn launch_shows_a_moving_progress_bar_on_a_terminal() {
     let bar = screen.lines().rfind(|l| l.contains("/200 it")).unwrap();
     assert!(bar.contains("transitions/s"), "{bar}");
     assert!(bar.contains("ETA"), "{bar}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// The terminal closed under a run (a hang-up: SIGHUP to every process of
+/// it) stops it as Ctrl-C does: a checkpoint of the last complete iteration,
+/// nothing of the run left in `/dev/shm` or the process table, and
+/// `--resume` completes it with every iteration once.
+#[test]
+fn closing_the_terminal_stops_the_run_cleanly_and_it_resumes() {
+    if tmux_missing() {
+        return;
+    }
+    let dir = temp_dir("hangup");
+    let config = small_config(&dir, 4, 2000, 6);
+    let run_dir = dir.join("run");
+    let out = dir.join("stdout.txt");
+    let session = format!("fam-hgnn-hangup-{}", std::process::id());
+    // stdout to a file (it names the run id); stderr, the bar, on the terminal.
+    let script = format!(
+        "FAM_HGNN_BIN={} {}/scripts/launch.sh --config {} --actors 2 --run-dir {} > {}",
+        bin_dir().display(),
+        root().display(),
+        config.display(),
+        run_dir.display(),
+        out.display()
+    );
+    tmux(&[
+        "new-session",
+        "-d",
+        "-s",
+        &session,
+        "-x",
+        "160",
+        "-y",
+        "40",
+        &script,
+    ]);
+    wait_until(Duration::from_secs(60), "the first iteration", || {
+        !metrics(&run_dir).is_empty()
+    });
+    tmux(&["kill-session", "-t", &session]);
+    let stdout = || std::fs::read_to_string(&out).unwrap_or_default();
+    wait_until(
+        Duration::from_secs(30),
+        "launch.sh to finish after the hang-up",
+        || stdout().contains("learner exited"),
+    );
+    let stdout = stdout();
+    let start = stdout.find("(run id ").expect("launch.sh prints its run id") + "(run id ".len();
+    let run = stdout[start..].split([',', ')']).next().unwrap().to_string();
+    wait_until(
+        Duration::from_secs(10),
+        "every process of the run to exit",
+        || {
+            let ps = Command::new("pgrep").args(["-f", &run]).output().unwrap();
+            ps.stdout.is_empty()
+        },
+    );
+    assert_run_gone(&run);
+    let log = std::fs::read_to_string(run_dir.join("train.log")).unwrap();
+    assert!(log.contains("stopped by a signal"), "{log}");
+    let stopped_at = metrics(&run_dir).len();
+    assert!(
+        stopped_at < 6,
+        "the run was stopped, not finished: {stopped_at} iterations"
+    );
+
+    let resumed = Command::new(root().join("scripts/launch.sh"))
+        .env("FAM_HGNN_BIN", bin_dir())
+        .args(["--resume", "--actors", "2", "--run-dir"])
+        .arg(&run_dir)
+        .output()
+        .unwrap();
+    assert!(
+        resumed.status.success(),
+        "{}",
+        String::from_utf8_lossy(&resumed.stderr)
+    );
+    let iterations: Vec<String> = metrics(&run_dir)
+        .iter()
+        .map(|row| row.split(',').next().unwrap().to_string())
+        .collect();
+    let expected: Vec<String> = (1..=6).map(|i| i.to_string()).collect();
+    assert_eq!(iterations, expected);
     std::fs::remove_dir_all(dir).unwrap();
 }
 

@@ -285,6 +285,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 (None, _, false) => anyhow::bail!("--config is required for a new run"),
             };
             let config = Config::load(&config_path)?;
+            // Before any node exists: a stop signal from here on is a clean stop.
+            learner::train::stop::install()?;
             let opts = RunOptions {
                 run_dir,
                 resume,

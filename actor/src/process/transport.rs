@@ -126,9 +126,38 @@ impl Drop for RunNode {
     }
 }
 
-/// The node of one process of a run, with Ctrl-C and SIGTERM turned into
-/// termination requests that every WaitSet reports.
+/// Turns Ctrl-C, SIGTERM and a hang-up (SIGHUP, the terminal closed) into
+/// termination requests that every WaitSet and node wait reports, from now
+/// on. Idempotent.
+///
+/// iceoryx2 installs its handler lazily, at the first check for a request:
+/// a signal between a node's creation and that check would kill the process
+/// and leave the node dead in `/dev/shm`. So every process calls this before
+/// its first node ([`node`] does), and the learner before its own Ctrl-C
+/// handler, which chains after this one.
+pub fn catch_termination_requests() -> anyhow::Result<()> {
+    static INSTALLED: std::sync::OnceLock<()> = std::sync::OnceLock::new();
+    if INSTALLED.get().is_some() {
+        return Ok(());
+    }
+    // The first call installs iceoryx2's handler. It also consumes a pending
+    // request, of which there is none before any handler was installed.
+    let _ = iceoryx2_bb_posix::signal::SignalHandler::termination_requested();
+    // SAFETY: the action only calls raise(3), which is async-signal-safe.
+    unsafe {
+        signal_hook::low_level::register(signal_hook::consts::SIGHUP, || {
+            let _ = signal_hook::low_level::raise(signal_hook::consts::SIGTERM);
+        })
+    }
+    .context("cannot install the SIGHUP handler")?;
+    let _ = INSTALLED.set(());
+    Ok(())
+}
+
+/// The node of one process of a run, with Ctrl-C, SIGTERM and SIGHUP turned
+/// into termination requests that every WaitSet reports.
 pub fn node(run: &str, role: &str) -> anyhow::Result<RunNode> {
+    catch_termination_requests()?;
     let full = format!("fam-hgnn/{run}/{role}");
     let node_name =
         NodeName::new(&full).map_err(|e| anyhow::anyhow!("`{full}` is no valid node name: {e:?}"))?;

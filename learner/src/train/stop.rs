@@ -1,6 +1,7 @@
-//! Ctrl-C and SIGTERM as a request to stop: the training loop finishes or
-//! abandons the iteration in progress, checkpoints the last complete one,
-//! and returns. A second signal while the first is pending exits at once.
+//! Ctrl-C, SIGTERM and SIGHUP as a request to stop: the training loop
+//! finishes or abandons the iteration in progress, checkpoints the last
+//! complete one, and returns. A second signal while the first is pending
+//! exits at once.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
@@ -14,12 +15,14 @@ static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
 #[error("interrupted by a stop signal")]
 pub struct Interrupted;
 
-/// Turns SIGINT and SIGTERM into a stop request, from now on (a handler
-/// installed before, such as iceoryx2's, still runs first).
+/// Turns SIGINT and SIGTERM (and SIGHUP, raised again as a SIGTERM) into a
+/// stop request, from now on. iceoryx2's handler goes first, so that its
+/// WaitSets report the request too: call this before the first node.
 pub fn install() -> anyhow::Result<()> {
     if FLAG.get().is_some() {
         return Ok(());
     }
+    actor::process::transport::catch_termination_requests()?;
     let flag = FLAG.get_or_init(|| Arc::new(AtomicBool::new(false)));
     for signal in [SIGINT, SIGTERM] {
         // The order matters: the second signal exits because the first set the flag.
