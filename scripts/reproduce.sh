@@ -5,8 +5,10 @@
 # embedding-size studies and the mixed-size training, and writes RESULTS.md
 # with its plots. Rerun it to resume: finished runs and evaluations are kept.
 # Each finished run leaves results/experiments/<name>/ with its config,
-# metrics.csv, final checkpoint (final.safetensors) and evaluation
-# (transfer.json, as `actor eval --json` prints it): what is committed.
+# metrics.csv, final checkpoint (final.safetensors) and evaluations
+# (transfer.json with the deterministic policy, transfer-sample.json with
+# sampled actions, as `actor eval --json` prints them; 500 episodes an
+# obstacle count, on the same scenes as APF's apf.json): what is committed.
 #
 #   scripts/reproduce.sh [--quick] [--seeds K] [--models LIST] [--out DIR]
 #                        [--budget ITERATIONS] [--jobs J] [--no-studies]
@@ -43,7 +45,7 @@ done
 for v in "$seeds" "$budget" "$jobs"; do
   case "$v" in ''|*[!0-9]*|0) echo "reproduce.sh: --seeds, --budget and --jobs must be positive numbers" >&2; exit 2 ;; esac
 done
-episodes=100
+episodes=500
 if [ "$quick" = 1 ]; then
   seeds=1 budget=2 episodes=10
 fi
@@ -96,37 +98,45 @@ experiments() {
   for ((s = 0; s < seeds; s++)); do config "fam-hgnn-mixed-s$s" fam-hgnn "$s" eq19 "[64]" "[3, 13]"; done
 }
 
-# Trains one experiment up to the budget (resuming), then evaluates it.
+# Trains one experiment up to the budget (resuming), then evaluates its final
+# checkpoint in both action modes.
 run_one() {
   local name="$1" dir="$runs/$1" done_dir="$exp/$1"
   local log="$runs/$name.log"
-  # A run committed at this budget (its final checkpoint and evaluation) is done.
-  if [ -f "$done_dir/final.safetensors" ] && [ -f "$done_dir/transfer.json" ] \
-     && grep -q "\"budget\": $budget," "$done_dir/info.json" 2>/dev/null; then
-    say "$name: done before ($budget iterations, $done_dir)"
-    return 0
-  fi
-  local resume=()
-  [ -f "$dir/checkpoints/latest.safetensors" ] && resume=(--resume)
-  if [ "${#resume[@]}" = 1 ]; then
-    "$bin/learner" train --run-dir "$dir" --resume --stop-after "$budget" --no-progress >> "$log" 2>&1
+  # A run committed at this budget (its final checkpoint) is trained.
+  if [ -f "$done_dir/final.safetensors" ] && grep -q "\"budget\": $budget," "$done_dir/info.json" 2>/dev/null; then
+    say "$name: trained before ($budget iterations, $done_dir)"
   else
-    "$bin/learner" train --config "$runs/$name.toml" --run-dir "$dir" --stop-after "$budget" --no-progress >> "$log" 2>&1
-  fi || { say "training $name failed; see $log"; return 1; }
-  mkdir -p "$done_dir"
-  cp "$dir/metrics.csv" "$done_dir/metrics.csv"
-  cp "$dir/config.toml" "$done_dir/config.toml"
-  cp "$dir/checkpoints/latest.safetensors" "$done_dir/final.safetensors"
-  cp "$runs/$name.json" "$done_dir/info.json"
-  local counts="3,5,7,9,11,13"
-  grep -q '"model": "mlp"' "$runs/$name.json" && counts="7"
-  if [ ! -f "$done_dir/transfer.json" ] || [ "$dir/checkpoints/latest.safetensors" -nt "$done_dir/transfer.json" ]; then
-    "$bin/actor" eval --policy "$dir/checkpoints/latest.safetensors" --obstacles "$counts" \
-      --episodes "$episodes" --json > "$done_dir/transfer.json.tmp" 2>> "$log" \
-      || { say "evaluating $name failed; see $log"; return 1; }
-    mv "$done_dir/transfer.json.tmp" "$done_dir/transfer.json"
+    if [ -f "$dir/checkpoints/latest.safetensors" ]; then
+      "$bin/learner" train --run-dir "$dir" --resume --stop-after "$budget" --no-progress >> "$log" 2>&1
+    else
+      # A start that died before its first checkpoint left nothing to resume.
+      rm -rf "$dir"
+      "$bin/learner" train --config "$runs/$name.toml" --run-dir "$dir" --stop-after "$budget" --no-progress >> "$log" 2>&1
+    fi || { say "training $name failed; see $log"; return 1; }
+    mkdir -p "$done_dir"
+    cp "$dir/metrics.csv" "$done_dir/metrics.csv"
+    cp "$dir/config.toml" "$done_dir/config.toml"
+    cp "$dir/checkpoints/latest.safetensors" "$done_dir/final.safetensors"
+    cp "$runs/$name.json" "$done_dir/info.json"
+    rm -f "$done_dir/transfer.json" "$done_dir/transfer-sample.json"
+    say "$name: trained ($(tail -n 1 "$dir/metrics.csv" | cut -d, -f1) iterations)"
   fi
-  say "$name: done ($(tail -n 1 "$dir/metrics.csv" | cut -d, -f1) iterations)"
+  local counts="3,5,7,9,11,13"
+  grep -q '"model": "mlp"' "$done_dir/info.json" && counts="7"
+  # transfer.json: the deterministic policy; transfer-sample.json: sampled actions.
+  local mode file
+  for mode in mean sample; do
+    file="$done_dir/transfer.json"
+    [ "$mode" = sample ] && file="$done_dir/transfer-sample.json"
+    # An evaluation of another episode count is redone.
+    grep -q "\"episodes\": $episodes," "$file" 2>/dev/null && continue
+    "$bin/actor" eval --policy "$done_dir/final.safetensors" --obstacles "$counts" --mode "$mode" \
+      --episodes "$episodes" --json > "$file.tmp" 2>> "$log" \
+      || { say "evaluating $name ($mode) failed; see $log"; return 1; }
+    mv "$file.tmp" "$file"
+  done
+  say "$name: evaluated ($episodes episodes a count, mean and sample)"
 }
 export -f run_one say
 export runs exp bin budget episodes
@@ -140,7 +150,7 @@ echo "$names" | xargs -P "$jobs" -I{} bash -c 'run_one "$@"' _ {}
 [ -f "$exp/machine.txt" ] || echo "$(nproc) cores of an $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ //')" > "$exp/machine.txt"
 
 say "APF, the learning-free baseline"
-if [ ! -f "$exp/apf.json" ]; then
+if ! grep -q "\"episodes\": $episodes," "$exp/apf.json" 2>/dev/null; then
   "$bin/actor" eval --policy apf --obstacles 3,5,7,9,11,13 --episodes "$episodes" --json > "$exp/apf.json.tmp"
   mv "$exp/apf.json.tmp" "$exp/apf.json"
 fi
