@@ -7,8 +7,9 @@
 #   --quick     short measurements (about a minute): checks the script, not for quoting
 #   --out FILE  the report to write (default BENCHMARKS.md; plots go to bench/ beside it)
 #
-# Sections: 1 the world (bench-env), 2 transport latency (bench-transport;
-# 2b a remote actor's chunk over Zenoh, bench-zenoh),
+# Sections: 1 the world (bench-env), 2 transport latency and the learner's
+# chunk check (bench-transport; 2b a remote actor's chunk over Zenoh, TLS
+# and plain TCP, bench-zenoh),
 # 3 collection throughput against actors (bench-collect), 4 the learner
 # (bench-update and the iteration split of section 5's run), 5 end to end
 # (scripts/launch.sh on configs/paper.toml for a fixed number of iterations).
@@ -73,6 +74,11 @@ zenoh_messages=2000
 record zenoh "learner bench-zenoh --messages $zenoh_messages --stream $zenoh_messages --json"
 if ! "$bin/learner" bench-zenoh --messages "$zenoh_messages" --stream "$zenoh_messages" --json > "$work/zenoh.json"; then
   say "no Zenoh measurement (a learner built without --features zenoh?)"; rm -f "$work/zenoh.json"
+fi
+# The same over TLS with mutual authentication, the README's recipe.
+record zenoh_tls "learner bench-zenoh --tls --messages $zenoh_messages --stream $zenoh_messages --json"
+if ! "$bin/learner" bench-zenoh --tls --messages "$zenoh_messages" --stream "$zenoh_messages" --json > "$work/zenoh-tls.json"; then
+  say "no Zenoh TLS measurement"; rm -f "$work/zenoh-tls.json"
 fi
 
 say "[3/5] collection throughput, actors $collect_actors x environments $collect_envs"

@@ -3,10 +3,14 @@
 # Zenoh. The learner hands each actor its slot, the run id and the run's
 # config, so this host needs the same build of the sources, not the same files.
 #
-#   scripts/launch-actors.sh --connect tcp/ADDR:PORT [--actors N] [--no-restart]
-#                            [--learner-timeout S]
+#   scripts/launch-actors.sh --connect tls/ADDR:PORT --tls DIR [--actors N]
+#                            [--no-restart] [--learner-timeout S]
 #
 #   --connect ENDPOINT    the learner's --listen endpoint (scripts/launch.sh --listen)
+#   --tls DIR             this host's certificates: actor-key.pem and actor.csr
+#                         from `actor certs request --dir DIR --name HOST`, and
+#                         from the learner's host the signed actor.pem and ca.pem
+#   --insecure            connect to a plain tcp/ endpoint
 #   --actors N            actor processes (default: one per core, nproc)
 #   --no-restart          leave an actor that failed dead
 #   --learner-timeout S   seconds an actor keeps trying to join, or waits for a
@@ -21,9 +25,12 @@ connect=""
 actors="$(nproc)"
 restart=1
 timeout=60
+link_args=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --connect) connect="$2"; shift 2 ;;
+    --tls) link_args+=(--tls "$2"); shift 2 ;;
+    --insecure) link_args+=(--insecure); shift ;;
     --actors) actors="$2"; shift 2 ;;
     --no-restart) restart=0; shift ;;
     --learner-timeout) timeout="$2"; shift 2 ;;
@@ -31,7 +38,7 @@ while [ $# -gt 0 ]; do
     *) echo "launch-actors.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
   esac
 done
-[ -n "$connect" ] || { echo "launch-actors.sh: --connect tcp/ADDR:PORT is required" >&2; exit 2; }
+[ -n "$connect" ] || { echo "launch-actors.sh: --connect tls/ADDR:PORT is required" >&2; exit 2; }
 case "$actors" in ''|*[!0-9]*|0) echo "launch-actors.sh: --actors must be a positive number" >&2; exit 2 ;; esac
 
 # FAM_HGNN_BIN names a folder of already built binaries (the tests use it).
@@ -45,13 +52,13 @@ pids=()
 stop_all() {
   for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
 }
-trap stop_all INT TERM
+trap stop_all INT TERM HUP
 
 for ((k = 0; k < actors; k++)); do
   (
-    trap 'kill -TERM "$child" 2>/dev/null; wait "$child"; exit 0' TERM INT
+    trap 'kill -TERM "$child" 2>/dev/null; wait "$child"; exit 0' TERM INT HUP
     while :; do
-      "$bin/actor" connect --connect "$connect" --learner-timeout "$timeout" &
+      "$bin/actor" connect --connect "$connect" "${link_args[@]}" --learner-timeout "$timeout" &
       child=$!
       status=0
       wait "$child" || status=$?

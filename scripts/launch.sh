@@ -4,7 +4,7 @@
 #
 #   scripts/launch.sh [--config FILE] [--actors N] [--run-dir DIR] [--resume]
 #                     [--no-restart] [--stop-after K]
-#                     [--listen tcp/ADDR:PORT [--remote-actors R]]
+#                     [--listen tls/ADDR:PORT --tls DIR [--remote-actors R]]
 #
 #   --config FILE        run config (default configs/paper.toml: the paper's training)
 #   --actors N           local actor processes (default: one per core, nproc)
@@ -15,6 +15,11 @@
 #   --listen ENDPOINT    also take R actors from other hosts over Zenoh
 #                        (scripts/launch-actors.sh --connect ENDPOINT there);
 #                        builds with --features zenoh; --actors may be 0
+#   --tls DIR            with a tls/ endpoint: the run's certificates
+#                        (learner certs init --dir DIR --host ADDR); only hosts
+#                        with a certificate signed by its CA can join
+#   --insecure           allow a plain tcp/ endpoint: anyone who reaches the
+#                        port can join, read the weights and send chunks
 #   --remote-actors R    remote actor slots (default 1)
 #
 # On a terminal the learner shows a progress bar (iterations, transitions/s,
@@ -30,6 +35,7 @@ resume=0
 restart=1
 listen=""
 remote=1
+link_args=()
 extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -40,6 +46,8 @@ while [ $# -gt 0 ]; do
     --no-restart) restart=0; shift ;;
     --stop-after) extra+=(--stop-after "$2"); shift 2 ;;
     --listen) listen="$2"; shift 2 ;;
+    --tls) link_args+=(--tls "$2"); shift 2 ;;
+    --insecure) link_args+=(--insecure); shift ;;
     --remote-actors) remote="$2"; shift 2 ;;
     -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit 0 ;;
     *) echo "launch.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
@@ -56,7 +64,7 @@ remote_args=()
 features=()
 if [ -n "$listen" ]; then
   total=$((actors + remote))
-  remote_args=(--listen "$listen" --remote-actors "$remote")
+  remote_args=(--listen "$listen" --remote-actors "$remote" "${link_args[@]}")
   features=(--features learner/zenoh,actor/zenoh)
 fi
 

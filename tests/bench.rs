@@ -112,6 +112,10 @@ fn bench_sh_quick_writes_a_complete_report_with_its_plots() {
         "## 4. The learner",
         "## 5. End to end",
         "quick run",
+        "the learner's check on arrival",
+        "### 2b. A remote actor's chunk over Zenoh",
+        "Zenoh, TLS with mutual authentication",
+        "Zenoh, plain TCP",
     ] {
         assert!(md.contains(section), "no `{section}` in:\n{md}");
     }

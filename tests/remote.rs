@@ -1,15 +1,19 @@
 //! A learner with one local (iceoryx2) and one remote (Zenoh) actor, the
-//! remote one in its own network namespace joined by a veth pair, for
-//! `configs/smoke.toml` (run for 400 iterations): the link is cut mid-run
-//! and restored. Needs root
-//! and iproute2; skipped with a message where a namespace cannot be made.
-//! The processes are started by the two scripts of the README's two-host
-//! recipe. Built only with `--features zenoh` (the README's test command
+//! remote one in its own network namespace joined by a veth pair:
+//! - the README's two-host recipe (certificates, `launch.sh --listen tls/`,
+//!   `launch-actors.sh --connect`) with `configs/smoke.toml` run for 400
+//!   iterations, the link cut mid-run and restored;
+//! - hosts without the run's certificate (none, another CA's) refused while
+//!   a signed one trains, receiving nothing;
+//! - a remote actor's malformed chunks refused (over `--insecure` TCP).
+//!
+//! Needs root and iproute2; skipped with a message where a namespace cannot
+//! be made. Built only with `--features zenoh` (the README's test command
 //! has it).
 
 use std::io::Write;
 use std::net::TcpListener;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -54,6 +58,60 @@ fn log_has(path: &Path, needle: &str) -> bool {
     std::fs::read_to_string(path).is_ok_and(|t| t.contains(needle))
 }
 
+/// Certificates as the README's recipe makes them: the run CA and the
+/// learner's certificate for `hosts` in `dir/learner`, and one actor host's
+/// key, signed certificate and the CA in `dir/<actor>`.
+fn make_certs(dir: &Path, hosts: &[String], actor: &str) -> (PathBuf, PathBuf) {
+    let run = |bin: &str, args: &[&str]| {
+        let out = command(bin).args(args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "{bin} {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let (learner, host) = (dir.join("learner"), dir.join(actor));
+    let learner_s = learner.to_str().unwrap();
+    let mut init = vec!["certs", "init", "--dir", learner_s];
+    for h in hosts {
+        init.extend(["--host", h.as_str()]);
+    }
+    run("learner", &init);
+    run(
+        "actor",
+        &[
+            "certs",
+            "request",
+            "--dir",
+            host.to_str().unwrap(),
+            "--name",
+            actor,
+        ],
+    );
+    let csr = host.join("actor.csr");
+    let signed = host.join("actor.pem");
+    run(
+        "learner",
+        &[
+            "certs",
+            "sign",
+            "--dir",
+            learner_s,
+            "--csr",
+            csr.to_str().unwrap(),
+            "--out",
+            signed.to_str().unwrap(),
+        ],
+    );
+    std::fs::copy(learner.join("ca.pem"), host.join("ca.pem")).unwrap();
+    (learner, host)
+}
+
+/// A free port on `ip`.
+fn free_port(ip: std::net::Ipv4Addr) -> u16 {
+    TcpListener::bind((ip, 0)).unwrap().local_addr().unwrap().port()
+}
+
 fn rows(run_dir: &Path) -> usize {
     std::fs::read_to_string(run_dir.join("metrics.csv")).map_or(0, |t| t.lines().count().saturating_sub(1))
 }
@@ -73,12 +131,8 @@ fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
     };
     let dir = temp_dir("remote");
     let run_dir = dir.join("run");
-    let port = TcpListener::bind((ns.host_ip, 0))
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let endpoint = format!("tcp/{}:{port}", ns.host_ip);
+    let endpoint = format!("tls/{}:{}", ns.host_ip, free_port(ns.host_ip));
+    let (learner_certs, host_certs) = make_certs(&dir, &[ns.host_ip.to_string()], "host-b");
     // configs/smoke.toml, run longer so that the cut and the return both
     // fall well within the run.
     let smoke = std::fs::read_to_string(root().join("configs/smoke.toml")).unwrap();
@@ -103,6 +157,8 @@ fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
             .arg("--run-dir")
             .arg(&run_dir)
             .args(["--actors", "1", "--listen", &endpoint, "--remote-actors", "1"])
+            .arg("--tls")
+            .arg(&learner_certs)
             .stdout(std::fs::File::create(&launch_out).unwrap())
             .stderr(std::fs::File::create(&err).unwrap()),
     );
@@ -110,6 +166,8 @@ fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
     let mut remote = Reaped::spawn(
         ns.command(root().join("scripts/launch-actors.sh"))
             .args(["--connect", &endpoint, "--actors", "1", "--no-restart"])
+            .arg("--tls")
+            .arg(&host_certs)
             .env("FAM_HGNN_BIN", bin_dir())
             .stdout(std::fs::File::create(dir.join("remote.out")).unwrap())
             .stderr(std::fs::File::create(&remote_log).unwrap()),
@@ -230,23 +288,42 @@ fn bench_zenoh_measures_a_chunk_across_the_link() {
     assert!(r["link"].as_str().unwrap().contains("namespace") || r["link"] == "loopback TCP");
 }
 
+/// How the learner listens and the remote actor connects.
+struct Link {
+    listen: String,
+    connect: String,
+    learner: Vec<String>,
+    remote: Vec<String>,
+}
+
+impl Link {
+    /// Plain TCP on `ns`'s link, both sides `--insecure`.
+    fn insecure(ns: &Netns) -> Self {
+        let endpoint = format!("tcp/{}:{}", ns.host_ip, free_port(ns.host_ip));
+        Link {
+            listen: endpoint.clone(),
+            connect: endpoint,
+            learner: vec!["--insecure".into()],
+            remote: vec!["--insecure".into()],
+        }
+    }
+}
+
 /// One run of `config` with a learner of one local actor and one remote
-/// actor (in `ns`, `--poison` or not); its run directory and learner log.
+/// actor (in `ns`, `--poison` or not), with `others` (commands of other
+/// hosts) started beside it; its run directory, the learner's log and what
+/// the others printed.
 fn local_and_remote_run(
     ns: &Netns,
     dir: &Path,
     config: &Path,
     name: &str,
+    link: &Link,
     poison: bool,
-) -> (std::path::PathBuf, String) {
+    others: Vec<Command>,
+) -> (PathBuf, String, Vec<String>) {
     let run = e2e::run_id(name);
     let run_dir = dir.join(name);
-    let port = TcpListener::bind((ns.host_ip, 0))
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let endpoint = format!("tcp/{}:{port}", ns.host_ip);
     let _cleanup = CleanupOnDrop(Some(run.clone()));
     let mut learner = Reaped::spawn(
         command("learner")
@@ -266,9 +343,19 @@ fn local_and_remote_run(
                 "--actors",
                 "1",
             ])
-            .args(["--listen", &endpoint, "--remote-actors", "1"])
+            .args(["--listen", &link.listen, "--remote-actors", "1"])
+            .args(&link.learner)
             .stderr(std::process::Stdio::piped()),
     );
+    let mut others: Vec<Reaped> = others
+        .into_iter()
+        .map(|mut c| {
+            Reaped::spawn(
+                c.stdout(std::process::Stdio::piped())
+                    .stderr(std::process::Stdio::null()),
+            )
+        })
+        .collect();
     let mut local = Reaped::spawn(
         command("actor")
             .args([
@@ -285,38 +372,172 @@ fn local_and_remote_run(
             .stderr(std::process::Stdio::null()),
     );
     let mut remote_cmd = ns.command(bin_dir().join("actor"));
-    remote_cmd.args(["connect", "--connect", &endpoint]);
+    remote_cmd
+        .args(["connect", "--connect", &link.connect])
+        .args(&link.remote);
     if poison {
         remote_cmd.arg("--poison");
     }
     let mut remote = Reaped::spawn(remote_cmd.stderr(std::process::Stdio::null()));
     assert!(wait_for(&mut remote.0, Duration::from_secs(120), "the remote actor").success());
     assert!(wait_for(&mut local.0, Duration::from_secs(20), "the local actor").success());
-    let out = std::mem::replace(&mut learner.0, Command::new("true").spawn().unwrap())
-        .wait_with_output()
-        .unwrap();
+    let take = |r: &mut Reaped| {
+        std::mem::replace(&mut r.0, Command::new("true").spawn().unwrap())
+            .wait_with_output()
+            .unwrap()
+    };
+    let out = take(&mut learner);
     let said = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(out.status.success(), "{said}");
-    (run_dir, said)
+    let heard = others
+        .iter_mut()
+        .map(|o| String::from_utf8_lossy(&take(o).stdout).into_owned())
+        .collect();
+    (run_dir, said, heard)
+}
+
+/// Skips a test where a namespace cannot be made.
+fn namespace(tag: &str, test: &str) -> Option<Netns> {
+    match Netns::create(tag) {
+        Ok(ns) => Some(ns),
+        Err(e) => {
+            let _ = writeln!(
+                std::io::stderr(),
+                "SKIPPED {test}: cannot make a network namespace (needs root and iproute2): {e}"
+            );
+            None
+        }
+    }
+}
+
+/// Three hosts, each in a namespace of its own: one with a certificate of
+/// the run's CA, one without a certificate, one with another CA's. The
+/// learner listens on every address; the signed host trains as over plain
+/// TCP, the others are refused at the handshake, by address, and receive
+/// neither a config nor a weights message.
+#[test]
+fn only_a_host_with_the_run_s_certificate_joins() {
+    let test = "only_a_host_with_the_run_s_certificate_joins";
+    let Some(signed) = namespace("tls1", test) else {
+        return;
+    };
+    let Some(bare) = namespace("tls2", test) else {
+        return;
+    };
+    let Some(foreign) = namespace("tls3", test) else {
+        return;
+    };
+    let dir = temp_dir("remote-tls");
+    let config = e2e::small_config(&dir, 4, 300, 5);
+    let hosts: Vec<String> = [&signed, &bare, &foreign]
+        .iter()
+        .map(|n| n.host_ip.to_string())
+        .collect();
+    let (learner_certs, signed_certs) = make_certs(&dir, &hosts, "signed");
+    let (_, foreign_certs) = make_certs(&dir.join("other"), &[foreign.host_ip.to_string()], "foreign");
+    let port = free_port(std::net::Ipv4Addr::UNSPECIFIED);
+    let on = |ns: &Netns| format!("tls/{}:{port}", ns.host_ip);
+    let link = Link {
+        listen: format!("tls/0.0.0.0:{port}"),
+        connect: on(&signed),
+        learner: vec!["--tls".into(), learner_certs.to_string_lossy().into_owned()],
+        remote: vec!["--tls".into(), signed_certs.to_string_lossy().into_owned()],
+    };
+    let probe = |ns: &Netns, how: &[&str]| {
+        let mut c = ns.command(bin_dir().join("actor"));
+        c.args(["probe", "--connect", &on(ns), "--listen-for", "8"])
+            .args(how);
+        c
+    };
+    let ca = learner_certs.join("ca.pem");
+    let strangers = vec![
+        probe(&bare, &["--no-certificate-trusting", ca.to_str().unwrap()]),
+        probe(&foreign, &["--tls", foreign_certs.to_str().unwrap()]),
+    ];
+    let (alone, _, _) = local_and_remote_run(&signed, &dir, &config, "alone", &link, false, Vec::new());
+    let (beside, said, heard) =
+        local_and_remote_run(&signed, &dir, &config, "beside", &link, false, strangers);
+    for (ns, what) in [(&bare, "peer sent no certificates"), (&foreign, "UnknownCA")] {
+        assert!(
+            said.contains(&format!("refused a remote host at {}:", ns.peer_ip)) && said.contains(what),
+            "no refusal of {} ({what}):\n{said}",
+            ns.peer_ip
+        );
+    }
+    for report in &heard {
+        let r: serde_json::Value =
+            serde_json::from_str(report.trim()).unwrap_or_else(|e| panic!("{e}: {report}"));
+        assert_eq!(r["session"], false, "{r}");
+        assert_eq!(r["join_replies"], 0, "a stranger got the config: {r}");
+        assert_eq!(r["samples"], 0, "a stranger got weights: {r}");
+    }
+    assert_eq!(e2e::metrics(&alone), e2e::metrics(&beside));
+    let weights = |d: &Path| {
+        model::checkpoint::Checkpoint::load(&d.join("checkpoints/latest.safetensors"))
+            .unwrap()
+            .tensors
+    };
+    assert!(weights(&alone) == weights(&beside), "the final weights differ");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Plain TCP needs `--insecure` on both sides, and the learner warns.
+#[test]
+fn plain_tcp_is_refused_without_insecure() {
+    let learner = command("learner")
+        .args(["train", "--config"])
+        .arg(root().join("configs/smoke.toml"))
+        .args([
+            "--run-dir",
+            "/nonexistent/never-made",
+            "--transport",
+            "shm",
+            "--run-id",
+            "e2e-tcp-refused",
+        ])
+        .args(["--listen", "tcp/127.0.0.1:1", "--actors", "0"])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&learner.stderr);
+    assert!(!learner.status.success());
+    assert!(
+        said.contains("plain TCP") && said.contains("--insecure"),
+        "{said}"
+    );
+    let actor = command("actor")
+        .args(["connect", "--connect", "tcp/127.0.0.1:1"])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&actor.stderr);
+    assert!(!actor.status.success());
+    assert!(
+        said.contains("plain TCP") && said.contains("--insecure"),
+        "{said}"
+    );
+    let missing = command("actor")
+        .args(["connect", "--connect", "tls/127.0.0.1:1", "--tls", "/nonexistent"])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&missing.stderr);
+    assert!(
+        said.contains("ca.pem is missing") && said.contains("actor certs request"),
+        "{said}"
+    );
 }
 
 #[test]
 fn a_remote_actor_s_malformed_chunks_are_refused_and_change_nothing() {
-    let ns = match Netns::create("e2ep") {
-        Ok(ns) => ns,
-        Err(e) => {
-            let _ = writeln!(
-                std::io::stderr(),
-                "SKIPPED a_remote_actor_s_malformed_chunks_are_refused_and_change_nothing: cannot make a network \
-                 namespace (needs root and iproute2): {e}"
-            );
-            return;
-        }
+    let Some(ns) = namespace(
+        "e2ep",
+        "a_remote_actor_s_malformed_chunks_are_refused_and_change_nothing",
+    ) else {
+        return;
     };
     let dir = temp_dir("remote-poison");
     let config = e2e::small_config(&dir, 4, 300, 5);
-    let (clean, _) = local_and_remote_run(&ns, &dir, &config, "clean", false);
-    let (poisoned, said) = local_and_remote_run(&ns, &dir, &config, "poisoned", true);
+    let link = Link::insecure(&ns);
+    let (clean, _, _) = local_and_remote_run(&ns, &dir, &config, "clean", &link, false, Vec::new());
+    let (poisoned, said, _) = local_and_remote_run(&ns, &dir, &config, "poisoned", &link, true, Vec::new());
     for reason in [
         "reward NaN",
         "40 obstacles",

@@ -1,6 +1,22 @@
 //! Command-line values both binaries parse the same way.
 
+use std::path::PathBuf;
 use std::time::Duration;
+
+/// How a remote (Zenoh) link is secured: `--tls DIR` for a `tls/` endpoint,
+/// or `--insecure` for plain `tcp/`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct LinkFlags {
+    /// The folder of this host's certificates, for a tls/ endpoint: the
+    /// learner's from `learner certs init`, an actor host's from `actor
+    /// certs request` and the signed `actor.pem` beside the run's `ca.pem`.
+    #[arg(long, value_name = "DIR")]
+    pub tls: Option<PathBuf>,
+    /// Accept a plain tcp/ endpoint: anyone who reaches the port can join the
+    /// run, receive its config and weights, and send it chunks.
+    #[arg(long)]
+    pub insecure: bool,
+}
 
 /// The longest duration a flag takes: a day. Past it a number is a typo (or
 /// `inf`), and `Duration` itself cannot hold every float.

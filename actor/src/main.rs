@@ -105,9 +105,13 @@ enum Command {
     /// needs a build with `--features zenoh`): the learner hands it a slot,
     /// the run id and the run's config.
     Connect {
-        /// The learner's `--listen` endpoint, `tcp/ADDRESS:PORT`.
+        /// The learner's `--listen` endpoint: `tls/ADDRESS:PORT` (with
+        /// `--tls DIR`) or `tcp/ADDRESS:PORT` (with `--insecure`).
         #[arg(long)]
         connect: String,
+        /// How the link is secured.
+        #[command(flatten)]
+        link: actor::cli::LinkFlags,
         /// Seconds to keep trying to join, and to wait for a learner gone
         /// silent (its link may come back), before giving up.
         #[arg(long, default_value = "60", value_parser = actor::cli::seconds)]
@@ -116,6 +120,29 @@ enum Command {
         /// learner's chunk check).
         #[arg(long, hide = true)]
         poison: bool,
+    },
+    /// This host's key and certificate request for a learner over TLS
+    /// (needs a build with `--features zenoh`): send DIR/actor.csr to the
+    /// learner's host (`learner certs sign`) and put what comes back, the
+    /// signed certificate as DIR/actor.pem and the run's ca.pem, beside it.
+    Certs {
+        #[command(subcommand)]
+        action: CertsAction,
+    },
+    /// What a host that reaches a learner's endpoint receives in a while,
+    /// as JSON, without joining (a test hook).
+    #[command(hide = true)]
+    Probe {
+        #[arg(long)]
+        connect: String,
+        #[command(flatten)]
+        link: actor::cli::LinkFlags,
+        /// Over TLS, present no certificate (as a stranger's client would),
+        /// trusting the learner's by this CA file.
+        #[arg(long, conflicts_with_all = ["tls", "insecure"])]
+        no_certificate_trusting: Option<std::path::PathBuf>,
+        #[arg(long, default_value = "5", value_parser = actor::cli::seconds)]
+        listen_for: std::time::Duration,
     },
     /// Removes what the dead processes of a run left in shared memory.
     Cleanup {
@@ -293,9 +320,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Connect {
             connect,
+            link,
             learner_timeout,
             poison,
-        } => connect_remote(connect, learner_timeout, poison)?,
+        } => connect_remote(connect, &link, learner_timeout, poison)?,
+        Command::Certs { action } => certs(action)?,
+        Command::Probe {
+            connect,
+            link,
+            no_certificate_trusting,
+            listen_for,
+        } => probe(&connect, &link, no_certificate_trusting, listen_for)?,
         Command::Cleanup { run } => {
             actor::process::shm::check_run_id(&run)?;
             let removed = actor::process::transport::cleanup_run(&run)?;
@@ -436,9 +471,95 @@ fn print_table(policy: &str, rows: &[EvalRow]) {
     }
 }
 
+#[derive(Subcommand)]
+enum CertsAction {
+    /// Creates DIR/actor-key.pem (never to leave this host) and
+    /// DIR/actor.csr (to send to the learner's host).
+    Request {
+        /// The folder to create them in (nothing in it is overwritten).
+        #[arg(long)]
+        dir: std::path::PathBuf,
+        /// This host's name in its certificate.
+        #[arg(long)]
+        name: String,
+    },
+}
+
+/// The learner's endpoint, with the actor side's files of `--tls DIR`.
 #[cfg(feature = "zenoh")]
-fn connect_remote(connect: String, learner_timeout: std::time::Duration, poison: bool) -> anyhow::Result<()> {
+fn actor_security(
+    connect: &str,
+    link: &actor::cli::LinkFlags,
+) -> anyhow::Result<actor::process::zenoh::LinkSecurity> {
+    use actor::process::zenoh::{LinkSecurity, TlsFiles};
+    LinkSecurity::from_flags(
+        connect,
+        link.tls.as_deref(),
+        link.insecure,
+        TlsFiles::actor,
+        "`actor certs request --dir DIR --name HOST` makes the key and the request; the learner's host signs \
+         the request into actor.pem and gives ca.pem",
+    )
+}
+
+#[cfg(feature = "zenoh")]
+fn certs(action: CertsAction) -> anyhow::Result<()> {
+    match action {
+        CertsAction::Request { dir, name } => {
+            let csr = actor::process::certs::request(&dir, &name)?;
+            actor::say!(
+                "actor certs: {name}'s key and request in {}. Send {} to the learner's host (learner certs sign \
+                 --csr ...), then put the certificate it returns at {}/actor.pem and the run's ca.pem at {}/ca.pem",
+                dir.display(),
+                csr.display(),
+                dir.display(),
+                dir.display()
+            );
+            Ok(())
+        }
+    }
+}
+
+#[cfg(feature = "zenoh")]
+fn probe(
+    connect: &str,
+    link: &actor::cli::LinkFlags,
+    no_certificate_trusting: Option<std::path::PathBuf>,
+    listen_for: std::time::Duration,
+) -> anyhow::Result<()> {
+    let security = match no_certificate_trusting {
+        Some(ca) => actor::process::zenoh::LinkSecurity::TlsWithoutCertificate { ca },
+        None => actor_security(connect, link)?,
+    };
+    let report = actor::process::zenoh::probe(connect, &security, listen_for)?;
+    println!("{}", serde_json::to_string(&report)?);
+    Ok(())
+}
+
+#[cfg(not(feature = "zenoh"))]
+fn certs(_: CertsAction) -> anyhow::Result<()> {
+    bail!("certs needs an actor built with `cargo build --release -p actor --features zenoh`")
+}
+
+#[cfg(not(feature = "zenoh"))]
+fn probe(
+    _: &str,
+    _: &actor::cli::LinkFlags,
+    _: Option<std::path::PathBuf>,
+    _: std::time::Duration,
+) -> anyhow::Result<()> {
+    bail!("probe needs an actor built with `cargo build --release -p actor --features zenoh`")
+}
+
+#[cfg(feature = "zenoh")]
+fn connect_remote(
+    connect: String,
+    link: &actor::cli::LinkFlags,
+    learner_timeout: std::time::Duration,
+    poison: bool,
+) -> anyhow::Result<()> {
     let opts = actor::process::zenoh::RemoteOptions {
+        security: actor_security(&connect, link)?,
         connect,
         learner_timeout,
         poison,
@@ -451,6 +572,7 @@ fn connect_remote(connect: String, learner_timeout: std::time::Duration, poison:
 #[cfg(not(feature = "zenoh"))]
 fn connect_remote(
     _connect: String,
+    _link: &actor::cli::LinkFlags,
     _learner_timeout: std::time::Duration,
     _poison: bool,
 ) -> anyhow::Result<()> {

@@ -62,8 +62,9 @@ enum Command {
         #[arg(long, default_value = "5", value_parser = actor::cli::seconds)]
         absent_after: std::time::Duration,
         /// With `--transport shm`: also take actors on other hosts, which
-        /// connect to this Zenoh endpoint (`tcp/ADDRESS:PORT`; needs a build
-        /// with `--features zenoh`). `--actors` may then be 0.
+        /// connect to this Zenoh endpoint (`tls/ADDRESS:PORT` with `--tls
+        /// DIR`, or `tcp/ADDRESS:PORT` with `--insecure`; needs a build with
+        /// `--features zenoh`). `--actors` may then be 0.
         #[arg(long)]
         listen: Option<String>,
         /// With `--listen`: remote actor slots (ids after the local actors').
@@ -73,6 +74,16 @@ enum Command {
         /// before the first iteration.
         #[arg(long, default_value = "30", value_parser = actor::cli::seconds)]
         join_wait: std::time::Duration,
+        /// With `--listen`: how the link is secured.
+        #[command(flatten)]
+        link: actor::cli::LinkFlags,
+    },
+    /// The run's certificates for remote actors over TLS (needs a build
+    /// with `--features zenoh`): `init` on the learner's host, `actor certs
+    /// request` on each actor host, then `sign` here for each request.
+    Certs {
+        #[command(subcommand)]
+        action: CertsAction,
     },
     /// Validates a run afterwards from its numbered checkpoints: writes
     /// validation.csv and checkpoints/best.safetensors as `[validation]`
@@ -170,6 +181,9 @@ enum Command {
         /// Measure over loopback TCP, without a network namespace.
         #[arg(long)]
         loopback: bool,
+        /// Over TLS with mutual authentication (throwaway certificates), not plain TCP.
+        #[arg(long)]
+        tls: bool,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -179,6 +193,8 @@ enum Command {
     BenchZenohPeer {
         #[arg(long)]
         connect: String,
+        #[command(flatten)]
+        link: actor::cli::LinkFlags,
         #[arg(long)]
         run: String,
         #[arg(long)]
@@ -243,6 +259,33 @@ enum Command {
     },
 }
 
+#[derive(Subcommand)]
+enum CertsAction {
+    /// Creates the run's CA and the learner's certificate in DIR: ca.pem
+    /// (to give each actor host), ca-key.pem and learner-key.pem (never to
+    /// leave this host), learner.pem.
+    Init {
+        /// The folder to create them in (nothing in it is overwritten).
+        #[arg(long)]
+        dir: PathBuf,
+        /// An address or name actor hosts connect to (repeat it for each).
+        #[arg(long = "host", required = true)]
+        hosts: Vec<String>,
+    },
+    /// Signs an actor host's request (its actor.csr) with the CA in DIR.
+    Sign {
+        /// The folder of `certs init`.
+        #[arg(long)]
+        dir: PathBuf,
+        /// The actor host's actor.csr.
+        #[arg(long)]
+        csr: PathBuf,
+        /// The certificate to write (send it to the actor host as actor.pem, with ca.pem).
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
 fn main() {
     actor::log::main_of(|| run(Cli::parse()));
 }
@@ -262,6 +305,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             listen,
             remote_actors,
             join_wait,
+            link,
         } => {
             let (config_path, run_dir) = match (config, run_dir, resume) {
                 (_, None, true) => anyhow::bail!("--resume needs the --run-dir of the run to continue"),
@@ -310,6 +354,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         actors,
                         remote_actors,
                         &listen,
+                        &link,
                         absent,
                         join_wait,
                     )
@@ -467,14 +512,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             warmup,
             stream,
             loopback,
+            tls,
             json,
-        } => bench_zenoh(messages, warmup, stream, loopback, json),
+        } => bench_zenoh(messages, warmup, stream, loopback, tls, json),
         Command::BenchZenohPeer {
             connect,
+            link,
             run,
             messages,
             stream,
-        } => bench_zenoh_peer(&connect, &run, messages, stream),
+        } => bench_zenoh_peer(&connect, &link, &run, messages, stream),
+        Command::Certs { action } => certs(action),
         Command::Results { dir, out, plots } => {
             learner::report::results::write_results(&dir, &out, &plots)?;
             actor::say!("wrote {}", out.display());
@@ -539,12 +587,22 @@ fn remote_train(
     local: usize,
     remote: usize,
     listen: &str,
+    link: &actor::cli::LinkFlags,
     absent: std::time::Duration,
     join_wait: std::time::Duration,
 ) -> anyhow::Result<()> {
+    use actor::process::zenoh::{LinkSecurity, TlsFiles};
     actor::process::shm::check_run_id(run_id)?;
-    let mut source =
-        learner::source::zenoh::ZenohSource::new(config, run_id, local, remote, listen, absent, join_wait)?;
+    let security = LinkSecurity::from_flags(
+        listen,
+        link.tls.as_deref(),
+        link.insecure,
+        TlsFiles::learner,
+        "`learner certs init --dir DIR --host ADDRESS` makes the learner's files",
+    )?;
+    let mut source = learner::source::zenoh::ZenohSource::new(
+        config, run_id, local, remote, listen, &security, absent, join_wait,
+    )?;
     actor::say!("learner: run id {run_id}, {local} local and {remote} remote actor processes");
     train(config, &mut source, opts)
 }
@@ -558,6 +616,7 @@ fn remote_train(
     _local: usize,
     _remote: usize,
     _listen: &str,
+    _link: &actor::cli::LinkFlags,
     _absent: std::time::Duration,
     _join_wait: std::time::Duration,
 ) -> anyhow::Result<()> {
@@ -573,9 +632,10 @@ fn bench_zenoh(
     warmup: usize,
     stream: usize,
     loopback: bool,
+    tls: bool,
     json: bool,
 ) -> anyhow::Result<()> {
-    let r = learner::bench::zenoh::run(messages, warmup, stream, !loopback)?;
+    let r = learner::bench::zenoh::run(messages, warmup, stream, !loopback, tls)?;
     if json {
         println!("{}", serde_json::to_string(&r)?);
     } else {
@@ -590,16 +650,58 @@ fn bench_zenoh(
 }
 
 #[cfg(feature = "zenoh")]
-fn bench_zenoh_peer(connect: &str, run: &str, messages: usize, stream: usize) -> anyhow::Result<()> {
-    learner::bench::zenoh::peer(connect, run, messages, stream)
+fn bench_zenoh_peer(
+    connect: &str,
+    link: &actor::cli::LinkFlags,
+    run: &str,
+    messages: usize,
+    stream: usize,
+) -> anyhow::Result<()> {
+    use actor::process::zenoh::{LinkSecurity, TlsFiles};
+    let security =
+        LinkSecurity::from_flags(connect, link.tls.as_deref(), link.insecure, TlsFiles::actor, "")?;
+    learner::bench::zenoh::peer(connect, &security, run, messages, stream)
+}
+
+#[cfg(feature = "zenoh")]
+fn certs(action: CertsAction) -> anyhow::Result<()> {
+    use actor::process::certs;
+    match action {
+        CertsAction::Init { dir, hosts } => {
+            certs::init(&dir, &hosts)?;
+            actor::say!(
+                "learner certs: a run CA and the learner's certificate for {} in {}. Give each actor host \
+                 {}/ca.pem; keep ca-key.pem and learner-key.pem here. Then sign each host's request: \
+                 learner certs sign --dir {} --csr actor.csr --out HOST.pem",
+                hosts.join(", "),
+                dir.display(),
+                dir.display(),
+                dir.display()
+            );
+        }
+        CertsAction::Sign { dir, csr, out } => {
+            let name = certs::sign(&dir, &csr, &out)?;
+            actor::say!(
+                "learner certs: signed {name}'s request into {}: send it to that host as actor.pem, with {}/ca.pem",
+                out.display(),
+                dir.display()
+            );
+        }
+    }
+    Ok(())
 }
 
 #[cfg(not(feature = "zenoh"))]
-fn bench_zenoh(_: usize, _: usize, _: usize, _: bool, _: bool) -> anyhow::Result<()> {
+fn certs(_: CertsAction) -> anyhow::Result<()> {
+    anyhow::bail!("certs needs a learner built with `--features zenoh`")
+}
+
+#[cfg(not(feature = "zenoh"))]
+fn bench_zenoh(_: usize, _: usize, _: usize, _: bool, _: bool, _: bool) -> anyhow::Result<()> {
     anyhow::bail!("bench-zenoh needs a learner built with `--features zenoh`")
 }
 
 #[cfg(not(feature = "zenoh"))]
-fn bench_zenoh_peer(_: &str, _: &str, _: usize, _: usize) -> anyhow::Result<()> {
+fn bench_zenoh_peer(_: &str, _: &actor::cli::LinkFlags, _: &str, _: usize, _: usize) -> anyhow::Result<()> {
     anyhow::bail!("bench-zenoh-peer needs a learner built with `--features zenoh`")
 }

@@ -124,7 +124,7 @@ impl<L: ActorLink> TransitionSink for SegmentSink<'_, L> {
 }
 
 /// The transition of one step, as it goes over any transport.
-fn transition_of(obs: &GraphObservation, s: &StepRecord) -> Transition {
+pub fn transition_of(obs: &GraphObservation, s: &StepRecord) -> Transition {
     let mut f = 0;
     if s.terminated {
         f |= flags::TERMINATED;

@@ -1,7 +1,11 @@
 //! Actors on other hosts, over Zenoh (feature `zenoh`).
 //!
-//! The learner listens on a TCP endpoint; an actor host connects to it and
-//! asks for a slot (`actor connect`). The run's keys, all under
+//! The learner listens on an endpoint; an actor host connects to it and
+//! asks for a slot (`actor connect`). The link is TLS with mutual
+//! authentication (`tls/ADDRESS:PORT`): the learner accepts only hosts with a
+//! certificate of the run's CA ([`crate::process::certs`]), so a host without
+//! one gets no session, no config and no weights. Plain `tcp/` needs an
+//! explicit [`LinkSecurity::Insecure`]. The run's keys, all under
 //! `fam-hgnn/<run>/`, mirror the iceoryx2 services of [`crate::process::transport`]:
 //! - `chunks`: trajectory chunks, actors -> learner, each the bytes of a
 //!   [`TrajectoryChunk`] (its byte view, layout version checked on arrival);
@@ -29,6 +33,7 @@ use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
 use super::actor_loop::{load_weights, poison, run_actor_loop, ActorExit, ActorLink, WeightsEvent};
+pub use super::certs::TlsFiles;
 use crate::collector::{env_share, Collector};
 
 /// Session lease in milliseconds: a peer silent this long is dropped, with
@@ -48,22 +53,113 @@ pub fn zenoh_error(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow::anyhow!("zenoh: {e}")
 }
 
+/// How a remote link is secured.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum LinkSecurity {
+    /// TLS with mutual authentication: `tls/` endpoints, this side's
+    /// certificate and the run's CA.
+    Tls(TlsFiles),
+    /// Plain TCP (`tcp/` endpoints): anyone who reaches the port can join,
+    /// receive the weights and send chunks.
+    Insecure,
+    /// A TLS client that trusts `ca` but presents no certificate, as a
+    /// stranger's client would: the learner refuses it. Only `actor probe`
+    /// makes one, to test that refusal.
+    TlsWithoutCertificate {
+        /// The CA the client trusts the learner's certificate by.
+        ca: std::path::PathBuf,
+    },
+}
+
+impl LinkSecurity {
+    /// `--tls DIR` or `--insecure` (exactly one), checked against `endpoint`;
+    /// `files` picks the role's files in DIR.
+    pub fn from_flags(
+        endpoint: &str,
+        tls_dir: Option<&std::path::Path>,
+        insecure: bool,
+        files: fn(&std::path::Path) -> TlsFiles,
+        how: &str,
+    ) -> anyhow::Result<Self> {
+        let security = match (tls_dir, insecure) {
+            (Some(_), true) => bail!("--tls and --insecure exclude each other"),
+            (Some(dir), false) => {
+                let files = files(dir);
+                files.check(how)?;
+                LinkSecurity::Tls(files)
+            }
+            (None, true) => LinkSecurity::Insecure,
+            (None, false) if endpoint.starts_with("tcp/") => bail!(
+                "`{endpoint}` is plain TCP: anyone who reaches the port could join the run, receive its weights \
+                 and send it chunks. Use tls/ADDRESS:PORT with --tls DIR (see `learner certs --help`), or pass \
+                 --insecure to accept that"
+            ),
+            (None, false) => bail!("`{endpoint}` needs --tls DIR, the folder of this host's certificates ({how})"),
+        };
+        security.check_endpoint(endpoint)?;
+        Ok(security)
+    }
+
+    /// The endpoint's scheme is this security's: `tls/` or `tcp/`, then
+    /// `ADDRESS:PORT`.
+    pub fn check_endpoint(&self, endpoint: &str) -> anyhow::Result<()> {
+        let (scheme, what) = match self {
+            LinkSecurity::Tls(_) | LinkSecurity::TlsWithoutCertificate { .. } => {
+                ("tls/", "a TLS endpoint: write tls/ADDRESS:PORT")
+            }
+            LinkSecurity::Insecure => ("tcp/", "a TCP endpoint (--insecure): write tcp/ADDRESS:PORT"),
+        };
+        anyhow::ensure!(
+            endpoint
+                .strip_prefix(scheme)
+                .is_some_and(|rest| rest.contains(':')),
+            "`{endpoint}` is not {what}"
+        );
+        Ok(())
+    }
+}
+
 /// A Zenoh session that listens on `listen` (the learner) or connects to
-/// `connect` (an actor host), TCP only, without multicast scouting (so that
-/// two runs on one network never find each other) and with [`LEASE_MS`].
-pub fn open_session(listen: Option<&str>, connect: Option<&str>) -> anyhow::Result<zenoh::Session> {
-    // Zenoh's own diagnostics, with RUST_LOG (for example RUST_LOG=zenoh=info).
-    zenoh::try_init_log_from_env();
+/// `connect` (an actor host), without multicast scouting (so that two runs
+/// on one network never find each other) and with [`LEASE_MS`]. Over TLS
+/// both sides present a certificate and accept only the run CA's.
+pub fn open_session(
+    listen: Option<&str>,
+    connect: Option<&str>,
+    security: &LinkSecurity,
+) -> anyhow::Result<zenoh::Session> {
+    refusals::install();
     let mut c = zenoh::Config::default();
     let set = |c: &mut zenoh::Config, k: &str, v: String| {
         c.insert_json5(k, &v)
             .map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
     };
+    let path = |p: &std::path::Path| serde_json::to_string(&p.to_string_lossy()).expect("a string");
     for endpoint in listen.iter().chain(connect.iter()) {
-        anyhow::ensure!(
-            endpoint.starts_with("tcp/") && endpoint[4..].contains(':'),
-            "`{endpoint}` is not a TCP endpoint: write tcp/ADDRESS:PORT"
-        );
+        security.check_endpoint(endpoint)?;
+    }
+    match security {
+        LinkSecurity::Tls(files) => {
+            set(&mut c, "transport/link/tls/root_ca_certificate", path(&files.ca))?;
+            set(&mut c, "transport/link/tls/enable_mtls", "true".into())?;
+            let side = if listen.is_some() { "listen" } else { "connect" };
+            set(
+                &mut c,
+                &format!("transport/link/tls/{side}_certificate"),
+                path(&files.cert),
+            )?;
+            set(
+                &mut c,
+                &format!("transport/link/tls/{side}_private_key"),
+                path(&files.key),
+            )?;
+            set(&mut c, "transport/link/tls/verify_name_on_connect", "true".into())?;
+        }
+        LinkSecurity::TlsWithoutCertificate { ca } => {
+            anyhow::ensure!(listen.is_none(), "a listener always presents its certificate");
+            set(&mut c, "transport/link/tls/root_ca_certificate", path(ca))?;
+        }
+        LinkSecurity::Insecure => {}
     }
     match (listen, connect) {
         (Some(l), None) => {
@@ -85,6 +181,167 @@ pub fn open_session(listen: Option<&str>, connect: Option<&str>) -> anyhow::Resu
     zenoh::open(c).wait().map_err(zenoh_error)
 }
 
+/// [`open_session`] connecting to `connect`, given up after `within`: a
+/// host the learner refuses (or a learner not up) would otherwise wait
+/// forever, since the session keeps trying. A refusal is said as it happens.
+pub fn connect_session(
+    connect: &str,
+    security: &LinkSecurity,
+    within: Duration,
+) -> anyhow::Result<zenoh::Session> {
+    security.check_endpoint(connect)?;
+    let (tx, opened) = crossbeam_channel::bounded(1);
+    let (to, security) = (connect.to_string(), security.clone());
+    std::thread::spawn(move || {
+        let _ = tx.send(open_session(None, Some(&to), &security));
+    });
+    match opened.recv_timeout(within) {
+        Ok(session) => session,
+        Err(_) => bail!(
+            "no session with the learner at {connect} within {:.0} s: is it up, and does it accept this host's \
+             certificate?",
+            within.as_secs_f64()
+        ),
+    }
+}
+
+/// What a host that reaches the learner's endpoint received in a while,
+/// without taking a slot (`actor probe`, a test hook: what a refused host
+/// gets).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct ProbeReport {
+    /// Whether a session with the learner opened at all.
+    pub session: bool,
+    /// Replies to a join query (each would carry the run's config).
+    pub join_replies: usize,
+    /// Samples of any key of any run (weights among them).
+    pub samples: usize,
+}
+
+/// Listens for `listen_for` to whatever a session to `connect` receives:
+/// every key under `fam-hgnn/`, and the replies to one join query.
+pub fn probe(connect: &str, security: &LinkSecurity, listen_for: Duration) -> anyhow::Result<ProbeReport> {
+    let started = Instant::now();
+    let session = match connect_session(connect, security, listen_for) {
+        Ok(s) => s,
+        Err(_) => return Ok(ProbeReport::default()),
+    };
+    let samples = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let count = samples.clone();
+    let _sub = session
+        .declare_subscriber("fam-hgnn/**")
+        .callback(move |_| {
+            count.fetch_add(1, Ordering::Relaxed);
+        })
+        .wait()
+        .map_err(zenoh_error)?;
+    let mut join_replies = 0;
+    let replies = session
+        .get(format!("{JOIN_KEY}?probe"))
+        .timeout(Duration::from_secs(1))
+        .wait()
+        .map_err(zenoh_error)?;
+    while let Ok(reply) = replies.recv() {
+        join_replies += usize::from(reply.result().is_ok());
+    }
+    std::thread::sleep(listen_for.saturating_sub(started.elapsed()));
+    Ok(ProbeReport {
+        session: true,
+        join_replies,
+        samples: samples.load(Ordering::Relaxed),
+    })
+}
+
+/// Zenoh's log, with the TLS link's refusals of a peer said as diagnostic
+/// lines: a host refused for its certificate is named, however quiet the
+/// rest of Zenoh's log is.
+mod refusals {
+    use std::collections::HashMap;
+    use std::sync::Mutex;
+
+    use tracing::field::{Field, Visit};
+    use tracing::{Event, Level, Subscriber};
+    use tracing_subscriber::layer::{Context, Layer, SubscriberExt};
+    use tracing_subscriber::util::SubscriberInitExt;
+
+    /// The diagnostic-line layer, and Zenoh's own log with `RUST_LOG` (for
+    /// example `RUST_LOG=zenoh=info`). Idempotent.
+    pub fn install() {
+        static INSTALLED: std::sync::Once = std::sync::Once::new();
+        INSTALLED.call_once(|| {
+            let env = std::env::var("RUST_LOG").ok().map(|_| {
+                tracing_subscriber::fmt::layer()
+                    .with_writer(std::io::stderr)
+                    .with_filter(tracing_subscriber::EnvFilter::from_default_env())
+            });
+            let _ = tracing_subscriber::registry()
+                .with(TlsRefusals::default())
+                .with(env)
+                .try_init();
+        });
+    }
+
+    /// Says a refused handshake of each address the first time, then at
+    /// powers of ten: a client that keeps retrying does not flood the log.
+    #[derive(Default)]
+    struct TlsRefusals {
+        seen: Mutex<HashMap<String, u64>>,
+    }
+
+    #[derive(Default)]
+    struct Message(String);
+
+    impl Visit for Message {
+        fn record_debug(&mut self, field: &Field, value: &dyn std::fmt::Debug) {
+            if field.name() == "message" {
+                self.0 = format!("{value:?}");
+            }
+        }
+    }
+
+    impl<S: Subscriber> Layer<S> for TlsRefusals {
+        fn on_event(&self, event: &Event<'_>, _: Context<'_, S>) {
+            let meta = event.metadata();
+            if *meta.level() > Level::WARN || !meta.target().starts_with("zenoh_link_tls") {
+                return;
+            }
+            let mut message = Message::default();
+            event.record(&mut message);
+            // The listener's message (vendor/tls-listener): "TLS handshake with ADDR failed: WHY".
+            let Some(rest) = message.0.strip_prefix("TLS handshake with ") else {
+                return;
+            };
+            let rest = rest.split(". Hint:").next().unwrap_or(rest);
+            let peer = rest.split(' ').next().unwrap_or("").to_string();
+            let why = match rest.split_once(": ") {
+                Some((_, why)) => why,
+                None if rest.ends_with("timed out") => "the handshake timed out",
+                None => rest,
+            };
+            // Counted by address: a retrying client comes from a new port each time.
+            let host = peer
+                .rsplit_once(':')
+                .map_or(peer.as_str(), |(host, _)| host)
+                .to_string();
+            let count = {
+                let mut seen = self.seen.lock().unwrap_or_else(|e| e.into_inner());
+                let n = seen.entry(host).or_insert(0);
+                *n += 1;
+                *n
+            };
+            let digits = count.to_string();
+            if digits.starts_with('1') && digits[1..].chars().all(|c| c == '0') {
+                let times = if count == 1 {
+                    String::new()
+                } else {
+                    format!(" ({count} times so far)")
+                };
+                crate::say!("learner: refused a remote host at {peer}: {why}{times}");
+            }
+        }
+    }
+}
+
 /// What the learner tells a joining actor.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct JoinReply {
@@ -103,8 +360,10 @@ pub struct JoinReply {
 /// How a remote actor reaches its learner.
 #[derive(Debug, Clone)]
 pub struct RemoteOptions {
-    /// `tcp/ADDRESS:PORT` of the learner's `--listen`.
+    /// The learner's `--listen` endpoint.
     pub connect: String,
+    /// How the link is secured.
+    pub security: LinkSecurity,
     /// How long to keep trying to join, and to wait for a learner that went
     /// silent (its link may come back), before giving up.
     pub learner_timeout: Duration,
@@ -259,8 +518,9 @@ impl ActorLink for ZenohLink<'_> {
 /// `actor run` does, over Zenoh, until the learner finishes the run (or stays
 /// silent past `opts.learner_timeout`).
 pub fn run_remote_actor(opts: &RemoteOptions) -> anyhow::Result<ActorExit> {
-    let session = open_session(None, Some(&opts.connect))?;
-    let slot = join(&session, opts.learner_timeout)?;
+    let started = Instant::now();
+    let session = connect_session(&opts.connect, &opts.security, opts.learner_timeout)?;
+    let slot = join(&session, opts.learner_timeout.saturating_sub(started.elapsed()))?;
     if slot.layout_version != LAYOUT_VERSION {
         bail!(
             "payload layout mismatch: this actor has layout v{LAYOUT_VERSION}, the learner of run {} has v{}; \

@@ -21,6 +21,10 @@
 //!
 //! Every process is a copy of this binary: the peers run the hidden
 //! `bench-transport-peer` command.
+//!
+//! Beside the transports, the learner's check of every arriving chunk
+//! ([`ChunkRules::violation`]) is timed on a full chunk of a real world's
+//! transitions: the cost each chunk pays on top of its transport.
 
 use std::io::{Read, Write};
 use std::mem::{size_of, MaybeUninit};
@@ -30,6 +34,7 @@ use std::process::{Child, Command};
 use std::ptr::addr_of_mut;
 use std::time::{Duration, Instant};
 
+use crate::source::gather::ChunkRules;
 use actor::process::transport::{self, ipc_error, Ipc, Sizing};
 use anyhow::{bail, Context};
 use hdrhistogram::Histogram;
@@ -102,6 +107,9 @@ pub struct TransportReport {
     pub chunk: Comparison,
     /// Learner send -> each actor holds the weights (every actor's samples together).
     pub weights: Comparison,
+    /// The learner's check of one arriving chunk (a valid one: every
+    /// transition is read).
+    pub chunk_check: Percentiles,
 }
 
 /// The peer roles, one per child process.
@@ -170,6 +178,7 @@ pub fn run(run: &str, messages: usize, actors: usize, warmup: usize) -> anyhow::
         let chunk_uds = ctx.uds_chunks()?;
         let weights_shm = ctx.shm_weights(actors, &flat)?;
         let weights_uds = ctx.uds_weights(actors, &flat)?;
+        let chunk_check = chunk_check(messages)?;
         Ok(TransportReport {
             messages,
             actors,
@@ -183,11 +192,54 @@ pub fn run(run: &str, messages: usize, actors: usize, warmup: usize) -> anyhow::
                 iceoryx2: Percentiles::of(&weights_shm),
                 uds: Percentiles::of(&weights_uds),
             },
+            chunk_check: Percentiles::of(&chunk_check),
         })
     })();
     let _ = std::fs::remove_dir_all(&scratch);
     let _ = transport::cleanup_run(&run);
     result
+}
+
+/// [`ChunkRules::violation`] timed `reps` times on one full chunk of the
+/// paper's world (one environment, the initial policy), as an actor fills it.
+fn chunk_check(reps: usize) -> anyhow::Result<Histogram<u64>> {
+    use actor::collector::{Collector, StepRecord, TransitionSink};
+    use actor::world::observation::GraphObservation;
+
+    struct Fill(Box<TrajectoryChunk>);
+    impl TransitionSink for Fill {
+        fn record(&mut self, _: usize, obs: &GraphObservation, s: &StepRecord) -> anyhow::Result<()> {
+            let h = &mut self.0.header;
+            self.0.transitions[h.len as usize] = actor::process::actor_loop::transition_of(obs, s);
+            h.len += 1;
+            Ok(())
+        }
+    }
+    let config = Config::default();
+    let model = ActorCritic::new(&config.model)?;
+    let mut collector = Collector::new(&config, 0..1, 0)?;
+    // SAFETY: every bit pattern of a chunk is valid.
+    let mut fill = Fill(unsafe { Box::<TrajectoryChunk>::new_zeroed().assume_init() });
+    fill.0.header = ChunkHeader {
+        layout_version: shm_types::LAYOUT_VERSION,
+        ..Default::default()
+    };
+    for _ in 0..CHUNK_CAPACITY {
+        collector.step(&model, &mut fill)?;
+    }
+    let rules = ChunkRules::new(&config, 1);
+    let chunks_per_env = config.ppo.n_steps / CHUNK_CAPACITY;
+    if let Some(why) = rules.violation(&fill.0, chunks_per_env) {
+        bail!("the benchmark's chunk is refused: {why}");
+    }
+    let mut hist = new_histogram();
+    for _ in 0..reps {
+        let start = monotonic_ns();
+        let verdict = std::hint::black_box(rules.violation(std::hint::black_box(&fill.0), chunks_per_env));
+        hist.record(monotonic_ns().saturating_sub(start))?;
+        debug_assert!(verdict.is_none());
+    }
+    Ok(hist)
 }
 
 /// What every part of the benchmark shares.

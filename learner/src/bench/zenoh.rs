@@ -16,7 +16,8 @@
 use std::process::Child;
 use std::time::{Duration, Instant};
 
-use actor::process::zenoh::{open_session, zenoh_error};
+use actor::process::certs;
+use actor::process::zenoh::{open_session, zenoh_error, LinkSecurity, TlsFiles};
 use anyhow::{bail, Context};
 use hdrhistogram::Histogram;
 use serde::Serialize;
@@ -35,6 +36,8 @@ const PEER_TIMEOUT: Duration = Duration::from_secs(20);
 pub struct ZenohReport {
     /// The link between the two processes.
     pub link: String,
+    /// `tls` (mutual authentication) or `tcp`.
+    pub security: String,
     /// Bytes of a chunk on the wire (its byte view).
     pub chunk_bytes: usize,
     /// Chunk latency, one at a time (warm-up excluded).
@@ -49,6 +52,15 @@ pub struct ZenohReport {
     pub mb_per_s: f64,
 }
 
+/// Removes the benchmark's throwaway certificates.
+struct RemoveOnDrop(std::path::PathBuf);
+
+impl Drop for RemoveOnDrop {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
 fn keys(run: &str) -> (String, String) {
     (
         actor::process::zenoh::key(run, "bench-chunks"),
@@ -57,8 +69,16 @@ fn keys(run: &str) -> (String, String) {
 }
 
 /// Runs the benchmark: `messages` chunks one at a time (the first `warmup`
-/// untimed), then `stream` back to back.
-pub fn run(messages: usize, warmup: usize, stream: usize, use_netns: bool) -> anyhow::Result<ZenohReport> {
+/// untimed), then `stream` back to back; over TLS with mutual
+/// authentication (throwaway certificates, made as the README's recipe
+/// makes them) or plain TCP.
+pub fn run(
+    messages: usize,
+    warmup: usize,
+    stream: usize,
+    use_netns: bool,
+    tls: bool,
+) -> anyhow::Result<ZenohReport> {
     anyhow::ensure!(
         messages > warmup,
         "--messages must exceed the warm-up of {warmup}"
@@ -86,8 +106,29 @@ pub fn run(messages: usize, warmup: usize, stream: usize, use_netns: bool) -> an
     let port = std::net::TcpListener::bind((host.as_str(), 0))?
         .local_addr()?
         .port();
-    let endpoint = format!("tcp/{host}:{port}");
-    let session = open_session(Some(&endpoint), None)?;
+    let certs_dir = std::env::temp_dir().join(format!("{run}-certs"));
+    let _ = std::fs::remove_dir_all(&certs_dir);
+    let _remove_certs = RemoveOnDrop(certs_dir.clone());
+    let (endpoint, security, peer_flags) = if tls {
+        let (learner_dir, actor_dir) = (certs_dir.join("learner"), certs_dir.join("actor"));
+        certs::init(&learner_dir, std::slice::from_ref(&host))?;
+        let csr = certs::request(&actor_dir, "bench-zenoh-peer")?;
+        certs::sign(&learner_dir, &csr, &actor_dir.join("actor.pem"))?;
+        std::fs::copy(learner_dir.join("ca.pem"), actor_dir.join("ca.pem"))?;
+        let flags = vec!["--tls".to_string(), actor_dir.to_string_lossy().into_owned()];
+        (
+            format!("tls/{host}:{port}"),
+            LinkSecurity::Tls(TlsFiles::learner(&learner_dir)),
+            flags,
+        )
+    } else {
+        (
+            format!("tcp/{host}:{port}"),
+            LinkSecurity::Insecure,
+            vec!["--insecure".to_string()],
+        )
+    };
+    let session = open_session(Some(&endpoint), None, &security)?;
     let (chunk_key, ack_key) = keys(&run);
     let (tx, arrivals) = crossbeam_channel::unbounded::<(u64, u64, u64)>();
     let _sub = session
@@ -113,6 +154,7 @@ pub fn run(messages: usize, warmup: usize, stream: usize, use_netns: bool) -> an
     };
     cmd.arg("bench-zenoh-peer")
         .args(["--connect", &endpoint, "--run", &run])
+        .args(&peer_flags)
         .args([
             "--messages",
             &messages.to_string(),
@@ -157,6 +199,7 @@ pub fn run(messages: usize, warmup: usize, stream: usize, use_netns: bool) -> an
         let bytes = std::mem::size_of::<TrajectoryChunk>();
         Ok(ZenohReport {
             link: link.clone(),
+            security: if tls { "tls" } else { "tcp" }.to_string(),
             chunk_bytes: bytes,
             latency: Percentiles::of(&hist),
             stream_chunks: stream,
@@ -205,8 +248,14 @@ fn wait_exit(child: &mut Child) -> anyhow::Result<()> {
 
 /// The sender's side (`bench-zenoh-peer`): connects to `connect`, sends
 /// `messages` chunks one at a time, then `stream` back to back.
-pub fn peer(connect: &str, run: &str, messages: usize, stream: usize) -> anyhow::Result<()> {
-    let session = open_session(None, Some(connect))?;
+pub fn peer(
+    connect: &str,
+    security: &LinkSecurity,
+    run: &str,
+    messages: usize,
+    stream: usize,
+) -> anyhow::Result<()> {
+    let session = open_session(None, Some(connect), security)?;
     let (chunk_key, ack_key) = keys(run);
     let (tx, acks) = crossbeam_channel::unbounded::<u64>();
     let _sub = session

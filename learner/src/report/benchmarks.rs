@@ -135,7 +135,26 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
                 series.push((format!("{what}, {label}, {placement}"), q));
             }
         }
+        // The learner's check of each arriving chunk, whichever transport brought it.
+        if let Some(p) = t.get("chunk_check") {
+            writeln!(
+                md,
+                "| chunk | + the learner's check on arrival | {placement} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {} |",
+                num(p, "p50_us")?,
+                num(p, "p90_us")?,
+                num(p, "p99_us")?,
+                num(p, "p999_us")?,
+                num(p, "max_us")?,
+                num(p, "count")?
+            )?;
+        }
     }
+    writeln!(
+        md,
+        "\nThe check (finite values, obstacle counts, attention range, flags and the sender's environments of \
+         every transition) reads the whole chunk once, in the learner, after any transport: it adds to each \
+         chunk's latency the time of its row."
+    )?;
     writeln!(md)?;
     for (placement, t) in &placements {
         for what in ["chunk", "weights"] {
@@ -165,7 +184,12 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
 
     // 2b. Zenoh: a remote actor's chunk.
     if let Ok(z) = read_json::<Value>(&dir.join("zenoh.json")) {
-        write_zenoh(&mut md, &z, &t, &cmd("zenoh"))?;
+        let tls = read_json::<Value>(&dir.join("zenoh-tls.json")).ok();
+        let command = match tls {
+            Some(_) => format!("{}`; `{}", cmd("zenoh"), cmd("zenoh_tls")),
+            None => cmd("zenoh"),
+        };
+        write_zenoh(&mut md, &z, tls.as_ref(), &t, &command)?;
     }
 
     // 3. Collection throughput.
@@ -319,8 +343,15 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
     Ok(())
 }
 
-/// The Zenoh subsection: a remote actor's chunk beside the local transports.
-fn write_zenoh(md: &mut String, z: &Value, local: &Value, command: &str) -> anyhow::Result<()> {
+/// The Zenoh subsection: a remote actor's chunk, over TLS and plain TCP,
+/// beside the local transports.
+fn write_zenoh(
+    md: &mut String,
+    z: &Value,
+    tls: Option<&Value>,
+    local: &Value,
+    command: &str,
+) -> anyhow::Result<()> {
     writeln!(
         md,
         "### 2b. A remote actor's chunk over Zenoh\n\nCommand: `{command}`\n\n\
@@ -337,11 +368,22 @@ fn write_zenoh(md: &mut String, z: &Value, local: &Value, command: &str) -> anyh
         "| transport | p50 (us) | p90 | p99 | p99.9 | max | one at a time (chunks/s) | back to back (chunks/s) | back to back (MB/s) |"
     )?;
     writeln!(md, "|---|---:|---:|---:|---:|---:|---:|---:|---:|")?;
-    let rows = [
+    let mut rows = vec![
         ("iceoryx2 (this host)", &local["chunk"]["iceoryx2"], None),
         ("Unix socket (this host)", &local["chunk"]["uds"], None),
-        ("Zenoh (TCP, across the link)", &z["latency"], Some(z)),
     ];
+    if let Some(t) = tls {
+        rows.push((
+            "Zenoh, TLS with mutual authentication (across the link)",
+            &t["latency"],
+            Some(t),
+        ));
+    }
+    rows.push((
+        "Zenoh, plain TCP, `--insecure` (across the link)",
+        &z["latency"],
+        Some(z),
+    ));
     for (label, p, stream) in rows {
         let mean = num(p, "mean_us")?;
         let (cps, mbps) = match stream {
@@ -365,6 +407,17 @@ fn write_zenoh(md: &mut String, z: &Value, local: &Value, command: &str) -> anyh
          sends a few hundred chunks per second (section 3), so the back-to-back rate bounds how many such remote \
          actors one link can feed, and the remote median stays well below the time between two chunks.\n"
     )?;
+    if let Some(t) = tls {
+        let ratio = |k: &str| -> anyhow::Result<f64> { Ok(num(&t["latency"], k)? / num(&z["latency"], k)?) };
+        writeln!(
+            md,
+            "TLS (the README's recipe; `--insecure` TCP is what anyone who reaches the port could join) takes \
+             {:.2}x plain TCP's median latency and {:.2}x its back-to-back time per chunk: the price of encrypting \
+             and authenticating every byte.\n",
+            ratio("p50_us")?,
+            num(z, "chunks_per_s")? / num(t, "chunks_per_s")?.max(1e-9)
+        )?;
+    }
     Ok(())
 }
 

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use actor::collector::env_share;
 use actor::process::transport::WAIT_SLICE;
-use actor::process::zenoh::{key, open_session, zenoh_error, JoinReply, JOIN_KEY};
+use actor::process::zenoh::{key, open_session, zenoh_error, JoinReply, LinkSecurity, JOIN_KEY};
 use anyhow::{bail, Context};
 use crossbeam_channel::Receiver;
 use model::config::Config;
@@ -71,7 +71,7 @@ pub struct ZenohSource {
 }
 
 impl ZenohSource {
-    /// Listens on `listen` for `remote` actors of run `run`, beside
+    /// Listens on `listen` (secured by `security`) for `remote` actors of run `run`, beside
     /// `local_actors` iceoryx2 actors (started with `--actors` of the
     /// total), and waits up to `join_wait` for every remote slot to be taken.
     #[allow(clippy::too_many_arguments)]
@@ -81,6 +81,7 @@ impl ZenohSource {
         local_actors: usize,
         remote: usize,
         listen: &str,
+        security: &LinkSecurity,
         absent_after: Duration,
         join_wait: Duration,
     ) -> anyhow::Result<Self> {
@@ -96,7 +97,14 @@ impl ZenohSource {
             0 => None,
             _ => Some(ShmSource::new(config, run, actors, absent_after)?),
         };
-        let session = open_session(Some(listen), None).with_context(|| format!("listening on {listen}"))?;
+        if *security == LinkSecurity::Insecure {
+            actor::say!(
+                "learner: WARNING: {listen} is plain TCP (--insecure): anyone who reaches the port can join the run, \
+                 receive its config and weights, and send it chunks"
+            );
+        }
+        let session =
+            open_session(Some(listen), None, security).with_context(|| format!("listening on {listen}"))?;
         let slots = Arc::new(Mutex::new(Slots {
             alive: vec![false; remote],
             handed_out: vec![None; remote],
