@@ -61,7 +61,9 @@ fi
 bin="${FAM_HGNN_BIN:-$root/target/release}"
 say() { echo "reproduce.sh: $*" >&2; }
 
-# A run's config: configs/paper.toml with the lines of one experiment changed.
+# A run's config: configs/paper.toml with the lines of one experiment changed,
+# and one gradient thread (--jobs runs trainings side by side, a core each;
+# every run of the study sums its gradient the same way).
 #   config NAME MODEL SEED [READOUT] [HEADS] [MIXED]
 config() {
   local name="$1" model="$2" seed="$3" readout="${4:-eq19}" heads="${5:-[64]}" mixed="${6:-[]}"
@@ -70,6 +72,7 @@ config() {
       -e "s|^head_sizes = .*|head_sizes = $heads|" \
       -e "s|^init_seed = .*|init_seed = $seed|" \
       -e "s|^seed = .*|seed = $seed|" \
+      -e "s|^threads = .*|threads = 1|" \
       "$root/configs/paper.toml" > "$path"
   if [ "$mixed" != "[]" ]; then
     sed -i -e "s|^obstacles = 7 .*|obstacles = 7\nmixed_obstacles = $mixed|" "$path"

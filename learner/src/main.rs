@@ -136,6 +136,9 @@ enum Command {
         /// TOML config (default: the built-in SPEC values).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// The gradient's threads (default: the config's `ppo.threads`).
+        #[arg(long)]
+        threads: Option<usize>,
         /// Graphs per minibatch.
         #[arg(long, default_value_t = 2048)]
         minibatch: usize,
@@ -451,14 +454,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::BenchUpdate {
             config,
+            threads,
             minibatch,
             reps,
             json,
         } => {
-            let config = match config {
+            let mut config = match config {
                 Some(p) => Config::load(&p).context("bench-update config")?,
                 None => Config::default(),
             };
+            config.ppo.threads = threads.unwrap_or(config.ppo.threads);
             anyhow::ensure!(
                 minibatch > 0 && reps > 0,
                 "--minibatch and --reps must be positive"
@@ -468,10 +473,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
                 println!(
-                    "minibatch step ({} graphs of {} nodes): {:.2} ms (batch {:.2}, forward and loss {:.2}, \
-                     backward {:.2}, optimiser {:.2}); forward 1 / 16 / 64 graphs: {:.0} / {:.0} / {:.0} us",
+                    "minibatch step ({} graphs of {} nodes, {} gradient threads): {:.2} ms (batch {:.2}, forward \
+                     and loss {:.2}, backward {:.2}, optimiser {:.2}); forward 1 / 16 / 64 graphs: {:.0} / {:.0} / \
+                     {:.0} us",
                     r.minibatch,
                     r.nodes,
+                    r.threads,
                     r.update_ms,
                     r.batch_ms,
                     r.forward_ms,

@@ -42,6 +42,8 @@ pub struct UpdateBench {
     pub nodes: usize,
     /// Graphs in the minibatch.
     pub minibatch: usize,
+    /// Threads that computed the gradient (`ppo.threads`).
+    pub threads: usize,
 }
 
 /// `count` graphs of `config.world.obstacles` obstacles, from episodes under
@@ -99,9 +101,10 @@ pub fn bench_update(config: &Config, minibatch: usize, reps: usize) -> anyhow::R
     let mut adam = Adam::new(model.params.len(), cfg.learning_rate, cfg.adam_eps);
     let mut params = model.params.to_flat()?;
     let mut phases = UpdateTimes::default();
+    let threads = cfg.gradient_threads();
     let mut step = |phases: &mut UpdateTimes| -> anyhow::Result<f64> {
         let t = Instant::now();
-        let mb = buffer.minibatch(&indices, &advantages, &returns)?;
+        let mb = buffer.minibatch_parts(&indices, &advantages, &returns, threads)?;
         phases.batch_s += t.elapsed().as_secs_f64();
         minibatch_step(&model, &mut adam, &mut params, &mb, &cfg, phases)?;
         Ok(t.elapsed().as_secs_f64() * 1e3)
@@ -136,5 +139,6 @@ pub fn bench_update(config: &Config, minibatch: usize, reps: usize) -> anyhow::R
         infer_us_b64: infer(64)?,
         nodes: n,
         minibatch,
+        threads,
     })
 }

@@ -195,33 +195,60 @@ impl RolloutBuffer {
         }
     }
 
-    /// The transitions `indices` as one minibatch: their graphs batched per
-    /// size, and every column in the same order, the advantages normalised
-    /// within the minibatch.
+    /// The minibatch of transitions `indices`: the graphs gathered by size,
+    /// each column in the same order, the advantages normalised over the
+    /// minibatch.
     pub fn minibatch(
         &self,
         indices: &[usize],
         advantages: &[f32],
         returns: &[f32],
     ) -> candle_core::Result<Minibatch> {
-        let groups = self.size_groups(indices);
-        let order: Vec<usize> = groups.iter().flat_map(|(_, g)| g.iter().copied()).collect();
-        let (mut nodes, mut attention) = (Vec::new(), Vec::new());
-        let mut graphs = Vec::with_capacity(groups.len());
-        for (n, group) in &groups {
-            self.gather_graphs(group, *n, &mut nodes, &mut attention);
-            graphs.push(GraphBatch::from_slices(&nodes, &attention, *n)?);
-        }
-        let column = |v: Vec<f32>| Tensor::from_vec(v, order.len(), &Device::Cpu);
-        let actions: Vec<f32> = order.iter().flat_map(|&i| self.actions[i]).collect();
+        let mut parts = self.minibatch_parts(indices, advantages, returns, 1)?;
+        Ok(parts.remove(0))
+    }
+
+    /// The minibatch of `indices` cut into `parts` shares of about equal
+    /// size, for a gradient computed in parallel: the advantages are
+    /// normalised over the whole minibatch first, so that the shares'
+    /// losses, each weighted by its share of the rows, sum to the
+    /// minibatch's. One part is [`Self::minibatch`]'s minibatch.
+    pub fn minibatch_parts(
+        &self,
+        indices: &[usize],
+        advantages: &[f32],
+        returns: &[f32],
+        parts: usize,
+    ) -> candle_core::Result<Vec<Minibatch>> {
+        let order: Vec<usize> = self
+            .size_groups(indices)
+            .into_iter()
+            .flat_map(|(_, g)| g)
+            .collect();
         let advantages: Vec<f32> = order.iter().map(|&i| advantages[i]).collect();
-        Ok(Minibatch {
-            graphs,
-            actions: Tensor::from_vec(actions, (order.len(), ACTION_DIM), &Device::Cpu)?,
-            old_log_prob: column(order.iter().map(|&i| self.log_probs[i]).collect())?,
-            advantages: column(normalize_advantages(&advantages))?,
-            returns: column(order.iter().map(|&i| returns[i]).collect())?,
-        })
+        let normalized = normalize_advantages(&advantages);
+        let share = order.len().div_ceil(parts.clamp(1, order.len().max(1))).max(1);
+        let (mut nodes, mut attention) = (Vec::new(), Vec::new());
+        let mut out = Vec::with_capacity(parts);
+        for (rows, adv) in order.chunks(share).zip(normalized.chunks(share)) {
+            // `order` is grouped by size, so each share is too.
+            let mut graphs = Vec::new();
+            for group in rows.chunk_by(|&a, &b| self.graph_nodes[a] == self.graph_nodes[b]) {
+                let n = self.graph_nodes[group[0]];
+                self.gather_graphs(group, n, &mut nodes, &mut attention);
+                graphs.push(GraphBatch::from_slices(&nodes, &attention, n)?);
+            }
+            let column = |v: Vec<f32>| Tensor::from_vec(v, rows.len(), &Device::Cpu);
+            let actions: Vec<f32> = rows.iter().flat_map(|&i| self.actions[i]).collect();
+            out.push(Minibatch {
+                graphs,
+                actions: Tensor::from_vec(actions, (rows.len(), ACTION_DIM), &Device::Cpu)?,
+                old_log_prob: column(rows.iter().map(|&i| self.log_probs[i]).collect())?,
+                advantages: column(adv.to_vec())?,
+                returns: column(rows.iter().map(|&i| returns[i]).collect())?,
+            });
+        }
+        Ok(out)
     }
 
     /// GAE advantages and returns (`advantages + values`) of every transition.
@@ -255,7 +282,8 @@ pub struct Minibatch {
     pub actions: Tensor,
     /// Their log-probabilities when sampled, `[M]`.
     pub old_log_prob: Tensor,
-    /// GAE advantages, normalised within the minibatch, `[M]`.
+    /// GAE advantages, normalised within the minibatch (the whole one,
+    /// where this is a share of it), `[M]`.
     pub advantages: Tensor,
     /// Returns (advantages plus values), `[M]`.
     pub returns: Tensor,

@@ -6,6 +6,11 @@
 //! gradient step: past `kl_stop_factor * target_kl` the minibatch is not
 //! applied and the epochs end. Otherwise clip the global gradient norm and
 //! take an Adam step.
+//!
+//! With `ppo.threads` above 1 the minibatch's loss and gradient are computed
+//! data-parallel: each thread takes a share of the graphs, its loss weighted
+//! by its share of the rows, and the shares' gradients are summed in share
+//! order, so that a run repeats exactly for a given thread count.
 
 use std::time::Instant;
 
@@ -15,7 +20,7 @@ use rand::seq::SliceRandom;
 use rand_pcg::Pcg64Mcg;
 
 use super::adam::{clip_global_norm, Adam};
-use super::loss::{minibatch_loss, LossCoefficients, LossInputs};
+use super::loss::{minibatch_loss, LossCoefficients, LossInputs, MinibatchLoss};
 use super::rollout::{Minibatch, RolloutBuffer};
 
 /// What an update reports (means over the minibatches that were evaluated).
@@ -77,6 +82,7 @@ pub fn update(
     rng: &mut Pcg64Mcg,
 ) -> anyhow::Result<UpdateStats> {
     let mut params = model.params.to_flat()?;
+    let threads = cfg.gradient_threads();
     let mut indices = buffer.active_indices();
     let mut stats = UpdateStats::default();
     let mut evaluated = 0usize;
@@ -84,7 +90,7 @@ pub fn update(
         indices.shuffle(rng);
         for mb_indices in indices.chunks(cfg.minibatch_size) {
             let mb = timed(&mut stats.times.batch_s, || {
-                buffer.minibatch(mb_indices, advantages, returns)
+                buffer.minibatch_parts(mb_indices, advantages, returns, threads)
             })?;
             let step = minibatch_step(model, adam, &mut params, &mb, cfg, &mut stats.times)?;
             evaluated += 1;
@@ -131,49 +137,42 @@ pub struct MinibatchStep {
 /// One minibatch step: the loss, and, unless the approximate KL has passed
 /// `kl_stop_factor * target_kl` (SB3 checks it before the step), the
 /// gradient, its global-norm clip and an Adam step on `params`, written
-/// back into `model`.
+/// back into `model`. The minibatch comes as `parts` (one, or a share per
+/// thread, [`RolloutBuffer::minibatch_parts`]).
 pub fn minibatch_step(
     model: &ActorCritic,
     adam: &mut Adam,
     params: &mut [f32],
-    mb: &Minibatch,
+    parts: &[Minibatch],
     cfg: &PpoConfig,
     times: &mut UpdateTimes,
 ) -> anyhow::Result<MinibatchStep> {
-    let loss = timed(&mut times.forward_s, || -> candle_core::Result<_> {
-        let out = model.forward_groups(&mb.graphs)?;
-        let log_prob = model.log_prob(&out.mean, &mb.actions)?;
-        let entropy = model.entropy()?;
-        let inputs = LossInputs {
-            log_prob: &log_prob,
-            old_log_prob: &mb.old_log_prob,
-            advantages: &mb.advantages,
-            value: &out.value,
-            returns: &mb.returns,
-            entropy: Some(&entropy),
-            mean: Some(&out.mean),
-        };
-        minibatch_loss(&inputs, &LossCoefficients::from(cfg))
-    })?;
-    // A NaN compares false with the KL limit: without these checks a
-    // diverged update would go on stepping.
-    finite("policy loss", loss.policy_loss)?;
-    finite("value loss", loss.value_loss)?;
-    finite("loss", loss.loss.to_scalar::<f32>()?)?;
-    finite("approximate KL", loss.approx_kl)?;
-    let mut step = MinibatchStep {
-        policy_loss: loss.policy_loss,
-        value_loss: loss.value_loss,
-        approx_kl: loss.approx_kl,
-        clip_fraction: loss.clip_fraction,
-        grad_norm: None,
+    let coefficients = LossCoefficients::from(cfg);
+    let (loss, flat) = match parts {
+        [mb] => {
+            let loss = timed(&mut times.forward_s, || part_loss(model, mb, &coefficients))?;
+            check_loss(&loss)?;
+            if loss.approx_kl > cfg.kl_stop_factor * cfg.target_kl {
+                return Ok(MinibatchStep::stopped(ReportedLoss::from(&loss)));
+            }
+            let grads = timed(&mut times.backward_s, || loss.loss.backward())?;
+            let flat = timed(&mut times.optimizer_s, || model.params.flat_grads(&grads))?;
+            (ReportedLoss::from(&loss), flat)
+        }
+        _ => {
+            // Forward and backward of every share at once: the time goes to forward_s.
+            let (loss, flat) = timed(&mut times.forward_s, || {
+                parallel_gradient(model, parts, &coefficients)
+            })?;
+            if loss.approx_kl > cfg.kl_stop_factor * cfg.target_kl {
+                return Ok(MinibatchStep::stopped(loss));
+            }
+            (loss, flat)
+        }
     };
-    if loss.approx_kl > cfg.kl_stop_factor * cfg.target_kl {
-        return Ok(step);
-    }
-    let grads = timed(&mut times.backward_s, || loss.loss.backward())?;
+    let mut step = MinibatchStep::stopped(loss);
+    let mut flat = flat;
     timed(&mut times.optimizer_s, || -> anyhow::Result<()> {
-        let mut flat = model.params.flat_grads(&grads)?;
         let norm = clip_global_norm(&mut flat, cfg.max_grad_norm);
         finite("gradient norm", norm)?;
         step.grad_norm = Some(norm);
@@ -182,6 +181,125 @@ pub fn minibatch_step(
         Ok(())
     })?;
     Ok(step)
+}
+
+/// The loss of one minibatch (or share), with its gradient graph.
+fn part_loss(
+    model: &ActorCritic,
+    mb: &Minibatch,
+    coefficients: &LossCoefficients,
+) -> candle_core::Result<MinibatchLoss> {
+    let out = model.forward_groups(&mb.graphs)?;
+    let log_prob = model.log_prob(&out.mean, &mb.actions)?;
+    let entropy = model.entropy()?;
+    let inputs = LossInputs {
+        log_prob: &log_prob,
+        old_log_prob: &mb.old_log_prob,
+        advantages: &mb.advantages,
+        value: &out.value,
+        returns: &mb.returns,
+        entropy: Some(&entropy),
+        mean: Some(&out.mean),
+    };
+    minibatch_loss(&inputs, coefficients)
+}
+
+/// A NaN compares false with the KL limit: without these checks a diverged
+/// update would go on stepping.
+fn check_loss(loss: &MinibatchLoss) -> anyhow::Result<()> {
+    finite("policy loss", loss.policy_loss)?;
+    finite("value loss", loss.value_loss)?;
+    finite("loss", loss.loss.to_scalar::<f32>()?)?;
+    finite("approximate KL", loss.approx_kl)?;
+    Ok(())
+}
+
+/// The figures of a minibatch's loss, without its graph.
+#[derive(Debug, Clone, Copy, Default)]
+struct ReportedLoss {
+    policy_loss: f32,
+    value_loss: f32,
+    approx_kl: f32,
+    clip_fraction: f32,
+}
+
+impl From<&MinibatchLoss> for ReportedLoss {
+    fn from(l: &MinibatchLoss) -> Self {
+        Self {
+            policy_loss: l.policy_loss,
+            value_loss: l.value_loss,
+            approx_kl: l.approx_kl,
+            clip_fraction: l.clip_fraction,
+        }
+    }
+}
+
+impl MinibatchStep {
+    /// A step that reports `l` and took no gradient step (yet).
+    fn stopped(l: ReportedLoss) -> Self {
+        Self {
+            policy_loss: l.policy_loss,
+            value_loss: l.value_loss,
+            approx_kl: l.approx_kl,
+            clip_fraction: l.clip_fraction,
+            grad_norm: None,
+        }
+    }
+}
+
+/// The minibatch's loss figures and flat gradient from its shares, one
+/// thread each (the first on this one): each share's loss is weighted by
+/// its share of the rows, so the weighted sums are the minibatch's means,
+/// and the gradients are summed in share order.
+fn parallel_gradient(
+    model: &ActorCritic,
+    parts: &[Minibatch],
+    coefficients: &LossCoefficients,
+) -> anyhow::Result<(ReportedLoss, Vec<f32>)> {
+    let rows: Vec<usize> = parts
+        .iter()
+        .map(|p| p.returns.dims1())
+        .collect::<candle_core::Result<_>>()?;
+    let total = rows.iter().sum::<usize>() as f64;
+    let share = |mb: &Minibatch, weight: f64| -> anyhow::Result<(ReportedLoss, Vec<f32>)> {
+        let loss = part_loss(model, mb, coefficients)?;
+        check_loss(&loss)?;
+        let grads = (&loss.loss * weight)?.backward()?;
+        Ok((ReportedLoss::from(&loss), model.params.flat_grads(&grads)?))
+    };
+    let results: Vec<anyhow::Result<(ReportedLoss, Vec<f32>)>> = std::thread::scope(|scope| {
+        let others: Vec<_> = parts[1..]
+            .iter()
+            .zip(&rows[1..])
+            .map(|(mb, &n)| scope.spawn(move || share(mb, n as f64 / total)))
+            .collect();
+        let first = share(&parts[0], rows[0] as f64 / total);
+        std::iter::once(first)
+            .chain(
+                others
+                    .into_iter()
+                    .map(|h| h.join().expect("a gradient thread panicked")),
+            )
+            .collect()
+    });
+    let mut reported = ReportedLoss::default();
+    let mut flat: Vec<f32> = Vec::new();
+    for (result, &n) in results.into_iter().zip(&rows) {
+        let (loss, grad) = result?;
+        let w = (n as f64 / total) as f32;
+        reported.policy_loss += w * loss.policy_loss;
+        reported.value_loss += w * loss.value_loss;
+        reported.approx_kl += w * loss.approx_kl;
+        reported.clip_fraction += w * loss.clip_fraction;
+        if flat.is_empty() {
+            flat = grad;
+        } else {
+            for (sum, g) in flat.iter_mut().zip(&grad) {
+                *sum += g;
+            }
+        }
+    }
+    Ok((reported, flat))
 }
 
 /// A quantity of the update that came out NaN or infinite: the update
@@ -214,6 +332,72 @@ fn timed<T>(total: &mut f64, f: impl FnOnce() -> T) -> T {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ppo::adam::Adam;
+
+    /// The weights and the step after one minibatch step on `parts` shares
+    /// of 256 graphs of the paper's world.
+    fn one_step(parts: usize) -> (Vec<f32>, MinibatchStep) {
+        let config = model::config::Config::default();
+        let m = 256;
+        let (nodes, att, n) = crate::bench::update::sample_graphs(&config, m).unwrap();
+        let mut buffer = RolloutBuffer::new(1, m, n);
+        buffer.nodes.copy_from_slice(&nodes);
+        buffer.attention.copy_from_slice(&att);
+        for (i, a) in buffer.actions.iter_mut().enumerate() {
+            *a = [(i % 13) as f32 / 6.5 - 1.0, (i % 7) as f32 / 3.5 - 1.0];
+        }
+        buffer.log_probs.fill(-1.5);
+        let advantages: Vec<f32> = (0..m).map(|i| ((i * 37) % 11) as f32 - 5.0).collect();
+        let returns: Vec<f32> = (0..m).map(|i| (i % 5) as f32).collect();
+        let indices: Vec<usize> = (0..m).rev().collect();
+        let cfg = PpoConfig {
+            kl_stop_factor: f32::INFINITY,
+            ..config.ppo.clone()
+        };
+        let model = ActorCritic::new(&config.model).unwrap();
+        let mut adam = Adam::new(model.params.len(), cfg.learning_rate, cfg.adam_eps);
+        let mut params = model.params.to_flat().unwrap();
+        let mb = buffer
+            .minibatch_parts(&indices, &advantages, &returns, parts)
+            .unwrap();
+        assert_eq!(mb.len(), parts);
+        let step = minibatch_step(
+            &model,
+            &mut adam,
+            &mut params,
+            &mb,
+            &cfg,
+            &mut UpdateTimes::default(),
+        )
+        .unwrap();
+        (params, step)
+    }
+
+    #[test]
+    fn shares_on_threads_give_the_minibatch_s_step_and_repeat_exactly() {
+        let (params, step) = one_step(1);
+        for parts in [2, 3] {
+            let (p, s) = one_step(parts);
+            let close = |a: f32, b: f32| (a - b).abs() <= 1e-5 * (1.0 + a.abs());
+            assert!(close(s.policy_loss, step.policy_loss), "{s:?} vs {step:?}");
+            assert!(close(s.value_loss, step.value_loss), "{s:?} vs {step:?}");
+            assert!(close(s.approx_kl, step.approx_kl), "{s:?} vs {step:?}");
+            assert!(close(s.clip_fraction, step.clip_fraction), "{s:?} vs {step:?}");
+            assert!(
+                close(s.grad_norm.unwrap(), step.grad_norm.unwrap()),
+                "{s:?} vs {step:?}"
+            );
+            let worst = p
+                .iter()
+                .zip(&params)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst < 1e-6, "{parts} shares: weights differ by up to {worst}");
+            // The same share count sums in the same order: bit for bit.
+            let (again, _) = one_step(parts);
+            assert!(again == p, "{parts} shares do not repeat exactly");
+        }
+    }
 
     #[test]
     fn the_learning_rate_is_constant_unless_annealed_to_its_last_share() {

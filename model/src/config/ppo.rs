@@ -52,6 +52,10 @@ pub struct PpoConfig {
     pub max_grad_norm: f32,
     /// Iterations of collect-then-update.
     pub iterations: usize,
+    /// Threads that compute a minibatch's gradient, each on its share of
+    /// the graphs (0: one per core). Not a recipe value: a run is
+    /// reproducible for a given thread count, and 1 sums as one thread always has.
+    pub threads: usize,
 }
 
 impl Default for PpoConfig {
@@ -75,6 +79,7 @@ impl Default for PpoConfig {
             noise_repeat: 1,
             max_grad_norm: 0.5,
             iterations: 300,
+            threads: 0,
         }
     }
 }
@@ -83,6 +88,14 @@ impl PpoConfig {
     /// Transitions per iteration.
     pub fn batch_size(&self) -> usize {
         self.n_envs * self.n_steps
+    }
+
+    /// The gradient's threads: `threads`, or with 0 one per core.
+    pub fn gradient_threads(&self) -> usize {
+        match self.threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        }
     }
 }
 
