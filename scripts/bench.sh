@@ -11,8 +11,10 @@
 # chunk check (bench-transport; 2b a remote actor's chunk over Zenoh, TLS
 # and plain TCP, bench-zenoh),
 # 3 collection throughput against actors (bench-collect), 4 the learner
-# (bench-update and the iteration split of section 5's run), 5 end to end
-# (scripts/launch.sh on configs/paper.toml for a fixed number of iterations).
+# (bench-update on one thread and on every core, and the iteration split of
+# section 5's run), 5 end to end (scripts/launch.sh on configs/paper.toml:
+# the whole 300-iteration paper run, about ten minutes; one iteration with
+# --quick).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 quick=0
@@ -41,7 +43,7 @@ if [ "$quick" = 1 ]; then
 else
   mode=full env_seconds=3 env_reps=3 update_reps=3 update_inner=20
   collect_actors="$(seq -s, 1 $((2 * cores)))" collect_envs="1,4,16" collect_steps=2048 collect_iters=3
-  e2e_iters=5
+  e2e_iters=300   # the whole paper run
 fi
 
 work="$(mktemp -d "${TMPDIR:-/tmp}/fam-hgnn-bench.XXXXXX")"
@@ -86,10 +88,11 @@ record collect "learner bench-collect --actors $collect_actors --envs $collect_e
 "$bin/learner" bench-collect --actors "$collect_actors" --envs "$collect_envs" --steps "$collect_steps" \
   --iterations "$collect_iters" --json > "$work/collect.json"
 
-say "[4/5] the PPO minibatch step ($update_reps runs)"
-record update "learner bench-update --reps $update_inner --json ($update_reps runs)"
+say "[4/5] the PPO minibatch step, on one thread and on $cores ($update_reps interleaved runs each)"
+record update "learner bench-update --threads T --reps $update_inner --json (T = 1, $cores; $update_reps interleaved runs)"
 for ((r = 0; r < update_reps; r++)); do
-  "$bin/learner" bench-update --reps "$update_inner" --json >> "$work/update.jsonl"
+  "$bin/learner" bench-update --threads 1 --reps "$update_inner" --json >> "$work/update.jsonl"
+  "$bin/learner" bench-update --threads "$cores" --reps "$update_inner" --json >> "$work/update-threads.jsonl"
 done
 
 say "[5/5] end to end: scripts/launch.sh, configs/paper.toml, $e2e_iters iterations, $cores actors"

@@ -228,7 +228,10 @@ impl RolloutBuffer {
         let advantages: Vec<f32> = order.iter().map(|&i| advantages[i]).collect();
         let normalized = normalize_advantages(&advantages);
         let share = order.len().div_ceil(parts.clamp(1, order.len().max(1))).max(1);
-        let (mut nodes, mut attention) = (Vec::new(), Vec::new());
+        // Sized once for the largest graphs: growing them would copy and fault pages.
+        let n_max = rows_max_nodes(&order, &self.graph_nodes);
+        let mut nodes = Vec::with_capacity(share * n_max * NODE_FEATURES);
+        let mut attention = Vec::with_capacity(share * n_max * n_max);
         let mut out = Vec::with_capacity(parts);
         for (rows, adv) in order.chunks(share).zip(normalized.chunks(share)) {
             // `order` is grouped by size, so each share is too.
@@ -287,6 +290,11 @@ pub struct Minibatch {
     pub advantages: Tensor,
     /// Returns (advantages plus values), `[M]`.
     pub returns: Tensor,
+}
+
+/// The most nodes a graph of `rows` has.
+fn rows_max_nodes(rows: &[usize], graph_nodes: &[usize]) -> usize {
+    rows.iter().map(|&i| graph_nodes[i]).max().unwrap_or(0)
 }
 
 /// Advantages normalised within the minibatch: `(a - mean) / (std + 1e-8)`,

@@ -262,6 +262,24 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
         med("infer_us_b16")?,
         med("infer_us_b64")?
     )?;
+    // The same step with the gradient data-parallel over every core.
+    if let Ok(threaded) = read_jsonl(&dir.join("update-threads.jsonl")) {
+        let step: Vec<f64> = threaded
+            .iter()
+            .map(|u| num(u, "update_ms"))
+            .collect::<anyhow::Result<_>>()?;
+        let threads = threaded.first().map_or(Ok(1.0), |u| num(u, "threads"))?;
+        let (one, many) = (med("update_ms")?, median(&step));
+        writeln!(
+            md,
+            "With the gradient data-parallel over {threads} threads (`ppo.threads`, each a share of the graphs; \
+             runs interleaved with the one-thread ones): **{many:.2} ms**, {:.2}x. Two single-thread processes side \
+             by side run about 1.26x slower each on this machine (`../shared/notes/two-cores.md`: the shared L3 \
+             and memory path), which bounds two threads near 1.6x; the minibatch's assembly, the gradient sum and \
+             Adam stay on one thread.\n",
+            one / many.max(1e-9)
+        )?;
+    }
     let e2e_dir = dir.join("e2e");
     let m = MetricsTable::read(&e2e_dir.join("metrics.csv"))?;
     let e2e: Value = read_json(&dir.join("e2e.json"))?;
