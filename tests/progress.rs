@@ -9,6 +9,21 @@ use std::time::{Duration, Instant};
 
 use e2e::{assert_run_gone, bin_dir, metrics, root, small_config, temp_dir, wait_until};
 
+/// `script` in a detached 160 x 40 terminal of tmux session `session`.
+fn start_terminal(session: &str, script: &str) {
+    tmux(&[
+        "new-session",
+        "-d",
+        "-s",
+        session,
+        "-x",
+        "160",
+        "-y",
+        "40",
+        script,
+    ]);
+}
+
 fn tmux_missing() -> bool {
     let missing = Command::new("tmux").arg("-V").output().is_err();
     if missing {
@@ -49,17 +64,7 @@ fn launch_shows_a_moving_progress_bar_on_a_terminal() {
         root().display(),
         dir.display()
     );
-    tmux(&[
-        "new-session",
-        "-d",
-        "-s",
-        &session,
-        "-x",
-        "160",
-        "-y",
-        "40",
-        &script,
-    ]);
+    start_terminal(&session, &script);
     let started = Instant::now();
     let (mut first, mut moved, mut screen) = (None, false, String::new());
     while started.elapsed() < Duration::from_secs(120) && !moved {
@@ -107,17 +112,7 @@ fn closing_the_terminal_stops_the_run_cleanly_and_it_resumes() {
         run_dir.display(),
         out.display()
     );
-    tmux(&[
-        "new-session",
-        "-d",
-        "-s",
-        &session,
-        "-x",
-        "160",
-        "-y",
-        "40",
-        &script,
-    ]);
+    start_terminal(&session, &script);
     wait_until(Duration::from_secs(60), "the first iteration", || {
         !metrics(&run_dir).is_empty()
     });

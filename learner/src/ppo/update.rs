@@ -160,10 +160,13 @@ pub fn minibatch_step(
             (ReportedLoss::from(&loss), flat)
         }
         _ => {
-            // Forward and backward of every share at once: the time goes to forward_s.
-            let (loss, flat) = timed(&mut times.forward_s, || {
-                parallel_gradient(model, parts, &coefficients)
-            })?;
+            // Every share's forward and backward at once: the first share's
+            // split between the two stands for the step's.
+            let start = Instant::now();
+            let (loss, flat, first_forward_s) = parallel_gradient(model, parts, &coefficients)?;
+            let total = start.elapsed().as_secs_f64();
+            times.forward_s += first_forward_s.min(total);
+            times.backward_s += (total - first_forward_s).max(0.0);
             if loss.approx_kl > cfg.kl_stop_factor * cfg.target_kl {
                 return Ok(MinibatchStep::stopped(loss));
             }
@@ -248,26 +251,35 @@ impl MinibatchStep {
 }
 
 /// The minibatch's loss figures and flat gradient from its shares, one
-/// thread each (the first on this one): each share's loss is weighted by
-/// its share of the rows, so the weighted sums are the minibatch's means,
-/// and the gradients are summed in share order.
+/// thread each (the first on this one), and the seconds of the first
+/// share's forward pass: each share's loss is weighted by its share of the
+/// rows, so the weighted sums are the minibatch's means, and the gradients
+/// are summed in share order.
 fn parallel_gradient(
     model: &ActorCritic,
     parts: &[Minibatch],
     coefficients: &LossCoefficients,
-) -> anyhow::Result<(ReportedLoss, Vec<f32>)> {
+) -> anyhow::Result<(ReportedLoss, Vec<f32>, f64)> {
+    /// A share's loss figures, gradient and forward seconds.
+    type Share = (ReportedLoss, Vec<f32>, f64);
     let rows: Vec<usize> = parts
         .iter()
         .map(|p| p.returns.dims1())
         .collect::<candle_core::Result<_>>()?;
     let total = rows.iter().sum::<usize>() as f64;
-    let share = |mb: &Minibatch, weight: f64| -> anyhow::Result<(ReportedLoss, Vec<f32>)> {
+    let share = |mb: &Minibatch, weight: f64| -> anyhow::Result<Share> {
+        let start = Instant::now();
         let loss = part_loss(model, mb, coefficients)?;
         check_loss(&loss)?;
+        let forward_s = start.elapsed().as_secs_f64();
         let grads = (&loss.loss * weight)?.backward()?;
-        Ok((ReportedLoss::from(&loss), model.params.flat_grads(&grads)?))
+        Ok((
+            ReportedLoss::from(&loss),
+            model.params.flat_grads(&grads)?,
+            forward_s,
+        ))
     };
-    let results: Vec<anyhow::Result<(ReportedLoss, Vec<f32>)>> = std::thread::scope(|scope| {
+    let results: Vec<anyhow::Result<Share>> = std::thread::scope(|scope| {
         let others: Vec<_> = parts[1..]
             .iter()
             .zip(&rows[1..])
@@ -284,8 +296,12 @@ fn parallel_gradient(
     });
     let mut reported = ReportedLoss::default();
     let mut flat: Vec<f32> = Vec::new();
-    for (result, &n) in results.into_iter().zip(&rows) {
-        let (loss, grad) = result?;
+    let mut first_forward_s = 0.0;
+    for (k, (result, &n)) in results.into_iter().zip(&rows).enumerate() {
+        let (loss, grad, forward_s) = result?;
+        if k == 0 {
+            first_forward_s = forward_s;
+        }
         let w = (n as f64 / total) as f32;
         reported.policy_loss += w * loss.policy_loss;
         reported.value_loss += w * loss.value_loss;
@@ -299,7 +315,7 @@ fn parallel_gradient(
             }
         }
     }
-    Ok((reported, flat))
+    Ok((reported, flat, first_forward_s))
 }
 
 /// A quantity of the update that came out NaN or infinite: the update

@@ -299,8 +299,11 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
             "minibatch gathering (graphs and columns into tensors)",
             mean("batch_s")?,
         ),
-        ("forward pass and loss", mean("forward_s")?),
-        ("backward pass", mean("backward_s")?),
+        (
+            "forward pass and loss (on several threads: the first share's part of the step)",
+            mean("forward_s")?,
+        ),
+        ("backward pass (likewise)", mean("backward_s")?),
         (
             "optimiser (gradients flattened, clipped, Adam, written back)",
             mean("optimizer_s")?,
