@@ -138,8 +138,10 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         .create(true)
         .append(true)
         .open(dir.join("train.log"))?;
+    // The gradient's thread count decides the summation order: said with the seed.
+    let threads = config.ppo.gradient_threads();
     let header = format!(
-        "{} run: seed {}, from iteration {}, config {}\n{}",
+        "{} run: seed {}, {threads} gradient threads, from iteration {}, config {}\n{}",
         if opts.resume { "resumed" } else { "new" },
         config.run.seed,
         run.state.iteration,
@@ -148,7 +150,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
     );
     log.write_all(header.as_bytes())?;
     actor::say!(
-        "learner: config {}; seed {}; run {} from iteration {}",
+        "learner: config {}; seed {}; {threads} gradient threads; run {} from iteration {}",
         opts.config_source,
         config.run.seed,
         dir.display(),

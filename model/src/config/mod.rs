@@ -267,6 +267,22 @@ mod tests {
     }
 
     #[test]
+    fn too_many_gradient_threads_are_refused_by_name() {
+        let err = Config::from_toml("[ppo]\nthreads = 100000\n").unwrap_err();
+        assert!(err.to_string().contains("ppo.threads"), "{err}");
+        assert!(err.to_string().contains("256"), "{err}");
+        let one_per_core = Config::from_toml("[ppo]\nthreads = 0\n").unwrap();
+        assert!(one_per_core.ppo.gradient_threads() >= 1);
+        assert_eq!(
+            Config::from_toml("[ppo]\nthreads = 3\n")
+                .unwrap()
+                .ppo
+                .gradient_threads(),
+            3
+        );
+    }
+
+    #[test]
     fn too_many_obstacles_are_refused_by_name() {
         let err = Config::from_toml("[world]\nobstacles = 17\n").unwrap_err();
         assert!(err.to_string().contains("world.obstacles"), "{err}");

@@ -58,6 +58,10 @@ pub struct PpoConfig {
     pub threads: usize,
 }
 
+/// The most gradient threads `ppo.threads` takes: each is a thread spawned
+/// per minibatch, and past the cores they only add overhead.
+pub const MAX_GRADIENT_THREADS: usize = 256;
+
 impl Default for PpoConfig {
     fn default() -> Self {
         Self {
@@ -128,6 +132,15 @@ impl PpoConfig {
         non_negative("ppo.ent_coef", self.ent_coef)?;
         non_negative("ppo.bound_coef", self.bound_coef)?;
         at_least_one("ppo.noise_repeat", self.noise_repeat)?;
+        if self.threads > MAX_GRADIENT_THREADS {
+            return invalid(
+                "ppo.threads",
+                format!(
+                    "at most {MAX_GRADIENT_THREADS} (0 is one per core), got {}",
+                    self.threads
+                ),
+            );
+        }
         positive("ppo.max_grad_norm", self.max_grad_norm)
     }
 }
