@@ -425,6 +425,34 @@ struct ZenohLink<'a> {
     poison: bool,
 }
 
+impl ZenohLink<'_> {
+    /// Waits until this session knows the learner's chunk subscriber, at most
+    /// the learner timeout. After a lost link the learner can see this
+    /// actor's token again before this side has the subscriber back, and a
+    /// put without a matching subscriber is dropped: the learner would then
+    /// wait for chunks that never come while this actor waits for weights.
+    fn wait_for_learner_subscriber(&self) -> anyhow::Result<()> {
+        let started = Instant::now();
+        while !self
+            .publisher
+            .matching_status()
+            .wait()
+            .map_err(zenoh_error)?
+            .matching()
+        {
+            if started.elapsed() > self.learner_timeout {
+                bail!(
+                    "the learner of run {} has not been reachable for {:?}; this actor stops",
+                    self.run,
+                    self.learner_timeout
+                );
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        Ok(())
+    }
+}
+
 impl ActorLink for ZenohLink<'_> {
     fn wait_for_weights(
         &mut self,
@@ -486,11 +514,12 @@ impl ActorLink for ZenohLink<'_> {
     }
 
     fn send(&mut self, env: usize, next_value: f32) -> anyhow::Result<()> {
-        let (first_env, share) = (self.chunks[0].header.env_id, self.chunks.len());
-        let chunk = &mut self.chunks[env];
-        if chunk.header.len == 0 {
+        if self.chunks[env].header.len == 0 {
             return Ok(());
         }
+        self.wait_for_learner_subscriber()?;
+        let (first_env, share) = (self.chunks[0].header.env_id, self.chunks.len());
+        let chunk = &mut self.chunks[env];
         chunk.header.next_value = next_value;
         chunk.header.sent_at_ns = shm_types::monotonic_ns();
         if self.poison && env == 0 && chunk.header.seq == 0 {
