@@ -58,7 +58,8 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         actors: usize,
         /// With `--transport shm`: seconds after which a dead actor's
-        /// environments are left out of the iteration.
+        /// environments are left out of the iteration (and a remote one's
+        /// that is connected but has sent nothing of it).
         #[arg(long, default_value = "5", value_parser = actor::cli::seconds)]
         absent_after: std::time::Duration,
         /// With `--transport shm`: also take actors on other hosts, which
@@ -216,6 +217,19 @@ enum Command {
         /// Folder of the PNG plots.
         #[arg(long, default_value = "results/plots")]
         plots: PathBuf,
+    },
+    /// Writes a seed study's report (scripts/seeds.sh): every seed's final
+    /// checkpoint, the median, mean and IQM over seeds with intervals.
+    SeedsReport {
+        /// The folder of the study (one sub-folder per config, seed-K inside).
+        #[arg(long)]
+        dir: PathBuf,
+        /// The markdown file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Folder of the curves' PNG (default: beside `out`).
+        #[arg(long)]
+        plots: Option<PathBuf>,
     },
     /// Writes BENCHMARKS.md and its plots from the measurements of scripts/bench.sh.
     BenchReport {
@@ -532,6 +546,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Certs { action } => certs(action),
         Command::Results { dir, out, plots } => {
             learner::report::results::write_results(&dir, &out, &plots)?;
+            actor::say!("wrote {}", out.display());
+            Ok(())
+        }
+        Command::SeedsReport { dir, out, plots } => {
+            let plots =
+                plots.unwrap_or_else(|| out.parent().unwrap_or(std::path::Path::new(".")).to_path_buf());
+            learner::report::seeds::write_seed_report(&dir, &out, &plots)?;
             actor::say!("wrote {}", out.display());
             Ok(())
         }

@@ -5,8 +5,15 @@
 //! figures disagree with the paper's claims the report says so.
 //!
 //! Each experiment is a sub-folder with `info.json` (what was trained),
-//! `metrics.csv` (the run's) and `transfer.json` (`actor eval --json`);
-//! `apf.json` holds the APF baseline's evaluation.
+//! `metrics.csv` (the run's), `transfer.json` (`actor eval --json`, the
+//! deterministic policy) and, where it was evaluated so, `transfer-sample.json`
+//! (`--mode sample`); `apf.json` holds the APF baseline's evaluation.
+//!
+//! Methods are compared over seeds, as Agarwal et al. (2021) recommend: each
+//! cell is the mean over seeds with its bootstrap 95% interval and the
+//! interquartile mean, every seed is listed, and a claim that one method
+//! beats another is made only where the intervals separate or the
+//! probability of improvement's interval excludes a coin flip.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -18,7 +25,7 @@ use serde::Deserialize;
 use serde_json::Value;
 
 use crate::report::plot::PALETTE;
-use crate::stats::mean;
+use crate::stats::{iqm, mean, mean_ci, probability_of_improvement_ci};
 use crate::train::metrics::MetricsTable;
 
 /// What `scripts/reproduce.sh` wrote about an experiment.
@@ -35,12 +42,166 @@ struct Info {
     quick: u8,
 }
 
+/// One row of an evaluation: what the report reads of it.
+#[derive(Debug, Clone, Copy)]
+struct Evaluated {
+    success: f64,
+    /// Wilson 95% interval of the success rate (NaN where an older
+    /// evaluation did not record it).
+    success_ci: [f64; 2],
+    mean_return: f64,
+}
+
+/// obstacles -> that count's evaluation.
+type Transfer = BTreeMap<u64, Evaluated>;
+
+/// How the evaluated policy acts (`actor eval --mode`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Mode {
+    /// The Gaussian's mean: the SPEC's evaluation, `transfer.json`.
+    Deterministic,
+    /// A clipped Gaussian sample, as Stable-Baselines3's `predict` acts by
+    /// default: `transfer-sample.json`.
+    Sampled,
+}
+
+impl Mode {
+    fn describe(self) -> &'static str {
+        match self {
+            Mode::Deterministic => "deterministic (the Gaussian's mean, the SPEC's evaluation)",
+            Mode::Sampled => "sampled actions (`actor eval --mode sample`)",
+        }
+    }
+}
+
 /// One evaluated run.
 struct Experiment {
     info: Info,
     metrics: MetricsTable,
-    /// obstacles -> (success rate, mean return).
-    transfer: BTreeMap<u64, (f64, f64)>,
+    deterministic: Transfer,
+    sampled: Option<Transfer>,
+    /// Episodes per obstacle count of the deterministic evaluation.
+    episodes: Option<usize>,
+}
+
+/// The paper's name of a model (`configs/paper.toml`'s `model.kind`).
+fn paper_name(model: &str) -> String {
+    match model {
+        "fam-hgnn" => "FAM-HGNN".into(),
+        "hgnn" => "HGNN".into(),
+        "rgcn" => "RGCN".into(),
+        "fam-rgcn" => "FAM-RGCN".into(),
+        "gcn" => "GCN".into(),
+        "fam-gcn" => "FAM-GCN".into(),
+        "gat" => "GAT".into(),
+        "mlp" => "MLP".into(),
+        other => other.into(),
+    }
+}
+
+/// A method's figure over its seeds.
+#[derive(Debug, Clone, Copy)]
+struct OverSeeds {
+    seeds: usize,
+    mean: f64,
+    /// Bootstrap 95% interval of the mean over seeds.
+    ci: (f64, f64),
+    iqm: f64,
+}
+
+impl OverSeeds {
+    fn of(values: &[f64]) -> Option<Self> {
+        (!values.is_empty()).then(|| Self {
+            seeds: values.len(),
+            mean: mean(values),
+            ci: mean_ci(values),
+            iqm: iqm(values),
+        })
+    }
+
+    /// `65% [55, 74], IQM 63%`; a single seed has no interval over seeds.
+    fn percent(&self, bold: bool) -> String {
+        let m = if bold {
+            format!("**{:.0}%**", 100.0 * self.mean)
+        } else {
+            format!("{:.0}%", 100.0 * self.mean)
+        };
+        if self.seeds < 2 {
+            return m;
+        }
+        format!(
+            "{m} [{:.0}, {:.0}], IQM {:.0}%",
+            100.0 * self.ci.0,
+            100.0 * self.ci.1,
+            100.0 * self.iqm
+        )
+    }
+}
+
+/// What two methods' seeds say about `a` against `b`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Verdict {
+    /// The bootstrap intervals of the means at 7 obstacles separate, `a` above.
+    Ahead,
+    /// The probability of improvement over every count is above a coin flip,
+    /// its interval included, though the means' intervals overlap.
+    LikelyAhead,
+    /// Neither: these seeds cannot tell the two apart.
+    Unresolved,
+    LikelyBehind,
+    Behind,
+    /// Fewer than two seeds of one of them: no claim either way.
+    TooFewSeeds,
+}
+
+/// `a` against `b`: at 7 obstacles, and the probability of improvement of
+/// `a` over `b` averaged over the obstacle counts both were evaluated at.
+#[derive(Debug, Clone, Copy)]
+struct Comparison {
+    a: OverSeeds,
+    b: OverSeeds,
+    improvement: f64,
+    improvement_ci: (f64, f64),
+    counts: usize,
+}
+
+impl Comparison {
+    fn verdict(&self) -> Verdict {
+        if self.a.seeds < 2 || self.b.seeds < 2 {
+            Verdict::TooFewSeeds
+        } else if self.a.ci.0 > self.b.ci.1 {
+            Verdict::Ahead
+        } else if self.a.ci.1 < self.b.ci.0 {
+            Verdict::Behind
+        } else if self.improvement_ci.0 > 0.5 {
+            Verdict::LikelyAhead
+        } else if self.improvement_ci.1 < 0.5 {
+            Verdict::LikelyBehind
+        } else {
+            Verdict::Unresolved
+        }
+    }
+
+    /// `65% [55, 74] against 40% [31, 50] at 7 obstacles; P(a > b) = 0.81 [0.60, 0.97] over 6 counts`.
+    fn describe(&self, a: &str, b: &str) -> String {
+        if self.verdict() == Verdict::TooFewSeeds {
+            return format!(
+                "{} against {} at 7 obstacles",
+                self.a.percent(false),
+                self.b.percent(false)
+            );
+        }
+        format!(
+            "{} against {} at 7 obstacles; P({a} > {b}) = {:.2} [{:.2}, {:.2}] over {} obstacle count{}",
+            self.a.percent(false),
+            self.b.percent(false),
+            self.improvement,
+            self.improvement_ci.0,
+            self.improvement_ci.1,
+            self.counts,
+            if self.counts == 1 { "" } else { "s" }
+        )
+    }
 }
 
 impl Experiment {
@@ -70,7 +231,13 @@ impl Experiment {
     }
 }
 
-fn read_transfer(path: &Path) -> anyhow::Result<BTreeMap<u64, (f64, f64)>> {
+/// The episodes per count of an evaluation (its first row's).
+fn episodes_evaluated(path: &Path) -> Option<usize> {
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()?;
+    Some(v["rows"][0]["episodes"].as_u64()? as usize)
+}
+
+fn read_transfer(path: &Path) -> anyhow::Result<Transfer> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let v: Value =
         serde_json::from_str(&text).with_context(|| format!("{} is no valid JSON", path.display()))?;
@@ -83,9 +250,14 @@ fn read_transfer(path: &Path) -> anyhow::Result<BTreeMap<u64, (f64, f64)>> {
                 r[k].as_f64()
                     .with_context(|| format!("no {k} in {}", path.display()))
             };
+            let ci = |i: usize| r["success_ci"][i].as_f64().unwrap_or(f64::NAN);
             Ok((
                 num("obstacles")? as u64,
-                (num("success_rate")?, num("mean_return")?),
+                Evaluated {
+                    success: num("success_rate")?,
+                    success_ci: [ci(0), ci(1)],
+                    mean_return: num("mean_return")?,
+                },
             ))
         })
         .collect()
@@ -115,11 +287,19 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
                 )
             })?;
         let metrics = MetricsTable::read(&path.join("metrics.csv"))?;
-        let transfer = read_transfer(&path.join("transfer.json"))?;
+        let deterministic = read_transfer(&path.join("transfer.json"))?;
+        let sample_path = path.join("transfer-sample.json");
+        let sampled = if sample_path.exists() {
+            Some(read_transfer(&sample_path)?)
+        } else {
+            None
+        };
         experiments.push(Experiment {
             info,
             metrics,
-            transfer,
+            deterministic,
+            sampled,
+            episodes: episodes_evaluated(&path.join("transfer.json")),
         });
     }
     anyhow::ensure!(!experiments.is_empty(), "no experiment in {}", dir.display());
@@ -145,6 +325,9 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         .filter(|m| groups.contains_key(*m))
         .collect();
     let first = &experiments[0].info;
+    // Episodes per count as evaluated (a run re-evaluated after training
+    // says so in its evaluation, not in info.json).
+    let episodes = experiments[0].episodes.unwrap_or(first.episodes);
     let budget = first.budget;
     let transitions = experiments[0].last("transitions");
     let seeds_of = |g: &str| groups.get(g).map_or(0, Vec::len);
@@ -168,8 +351,9 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
     writeln!(
         md,
         "**Budget.** Every run trains `configs/paper.toml` (its model swapped, its seed set) for the same {budget} \
-         iterations ({} transitions){}. Evaluation: {} deterministic episodes (the Gaussian mean) per obstacle \
-         count, evaluation seed 0 (the same scenes for every model). Rerunning `scripts/reproduce.sh --budget N` \
+         iterations ({} transitions){}. Evaluation: each run's final checkpoint, {} episodes per obstacle count \
+         {}, evaluation seed 0 (the same scenes for every model, none of them seen in training or validation). \
+         Rerunning `scripts/reproduce.sh --budget N` \
          with a larger N resumes every run where it stopped.\n",
         crate::report::benchmarks::thousands(transitions),
         if budget < 300 {
@@ -182,76 +366,219 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         } else {
             String::new()
         },
-        first.episodes
+        episodes,
+        if experiments.iter().any(|e| e.sampled.is_some()) {
+            "with the deterministic policy (the Gaussian's mean) and again with sampled actions"
+        } else {
+            "with the deterministic policy (the Gaussian's mean)"
+        }
     )?;
 
     // Table 6.
     let counts: Vec<u64> = {
         let mut c: Vec<u64> = experiments
             .iter()
-            .flat_map(|e| e.transfer.keys().copied())
+            .flat_map(|e| e.deterministic.keys().copied())
             .collect();
         c.sort_unstable();
         c.dedup();
         c
     };
-    let cell = |g: &str, n: u64| -> Option<(f64, f64)> {
-        let runs: Vec<(f64, f64)> = groups
-            .get(g)?
-            .iter()
-            .filter_map(|e| e.transfer.get(&n).copied())
-            .collect();
-        (!runs.is_empty()).then(|| {
-            (
-                mean(&runs.iter().map(|r| r.0).collect::<Vec<_>>()),
-                mean(&runs.iter().map(|r| r.1).collect::<Vec<_>>()),
-            )
+    // Every seed's evaluation of group `g` at `n` obstacles.
+    let evaluations = |g: &str, n: u64, mode: Mode| -> Vec<Evaluated> {
+        groups.get(g).map_or(Vec::new(), |runs| {
+            runs.iter()
+                .filter_map(|e| match mode {
+                    Mode::Deterministic => Some(&e.deterministic),
+                    Mode::Sampled => e.sampled.as_ref(),
+                })
+                .filter_map(|t| t.get(&n).copied())
+                .collect()
         })
+    };
+    let success = |g: &str, n: u64, mode: Mode| -> Option<OverSeeds> {
+        OverSeeds::of(
+            &evaluations(g, n, mode)
+                .iter()
+                .map(|e| e.success)
+                .collect::<Vec<_>>(),
+        )
+    };
+    let mean_return = |g: &str, n: u64| -> Option<f64> {
+        let r: Vec<f64> = evaluations(g, n, Mode::Deterministic)
+            .iter()
+            .map(|e| e.mean_return)
+            .collect();
+        (!r.is_empty()).then(|| mean(&r))
+    };
+    // `a` against `b`, over the counts both were evaluated at.
+    let compare = |a: &str, b: &str, mode: Mode| -> Option<Comparison> {
+        let shared: Vec<u64> = counts
+            .iter()
+            .copied()
+            .filter(|&n| !evaluations(a, n, mode).is_empty() && !evaluations(b, n, mode).is_empty())
+            .collect();
+        let scores = |g: &str| -> Vec<Vec<f64>> {
+            shared
+                .iter()
+                .map(|&n| evaluations(g, n, mode).iter().map(|e| e.success).collect())
+                .collect()
+        };
+        let (improvement, improvement_ci) = probability_of_improvement_ci(&scores(a), &scores(b));
+        Some(Comparison {
+            a: success(a, 7, mode)?,
+            b: success(b, 7, mode)?,
+            improvement,
+            improvement_ci,
+            counts: shared.len(),
+        })
+    };
+    let has_sampled = experiments.iter().any(|e| e.sampled.is_some());
+    let modes: Vec<Mode> = if has_sampled {
+        vec![Mode::Deterministic, Mode::Sampled]
+    } else {
+        vec![Mode::Deterministic]
     };
     writeln!(md, "## Size transfer (the paper's Table 6)\n")?;
     writeln!(
         md,
-        "Success rate, and in brackets the mean episodic return, of each model trained at 7 obstacles and run \
-         unchanged at other counts (mean over seeds; the MLP takes 7 obstacles only). Bold: the best success per \
-         column.\n"
+        "Success rate of each model trained at 7 obstacles and run unchanged at other counts: the mean over \
+         seeds, in brackets its bootstrap 95% interval over seeds, then the interquartile mean (IQM; the mean of \
+         the middle half of the seeds). The MLP takes 7 obstacles only. Bold: the best mean per column. Every \
+         seed is listed below the tables.\n"
     )?;
-    write!(md, "| model | seeds |")?;
+    let missing: Vec<String> = order
+        .iter()
+        .filter(|m| !groups.contains_key(**m))
+        .map(|m| paper_name(m))
+        .collect();
+    if !missing.is_empty() {
+        writeln!(
+            md,
+            "Of the paper's nine methods, not trained at this budget yet: {}.\n",
+            missing.join(", ")
+        )?;
+    }
+    for &mode in &modes {
+        writeln!(md, "### {}\n", mode.describe())?;
+        write!(md, "| model | seeds |")?;
+        for n in &counts {
+            write!(md, " {n} obstacles |")?;
+        }
+        writeln!(md)?;
+        writeln!(md, "|---|---:|{}", "---:|".repeat(counts.len()))?;
+        let apf_at = |n: u64| apf.as_ref().and_then(|a| a.get(&n)).map(|e| e.success);
+        let best: BTreeMap<u64, f64> = counts
+            .iter()
+            .map(|&n| {
+                let b = models
+                    .iter()
+                    .filter_map(|m| success(m, n, mode).map(|c| c.mean))
+                    .chain(apf_at(n))
+                    .fold(f64::MIN, f64::max);
+                (n, b)
+            })
+            .collect();
+        for m in &models {
+            write!(md, "| {} | {} |", paper_name(m), seeds_of(m))?;
+            for &n in &counts {
+                let cell = success(m, n, mode)
+                    .map_or("n/a".into(), |c| c.percent((c.mean - best[&n]).abs() < 1e-12));
+                write!(md, " {cell} |")?;
+            }
+            writeln!(md)?;
+        }
+        if apf.is_some() {
+            write!(md, "| APF (no learning) | - |")?;
+            for &n in &counts {
+                let cell = apf_at(n).map_or("n/a".into(), |s| {
+                    let text = format!("{:.0}%", 100.0 * s);
+                    if (s - best[&n]).abs() < 1e-12 {
+                        format!("**{text}**")
+                    } else {
+                        text
+                    }
+                });
+                write!(md, " {cell} |")?;
+            }
+            writeln!(md)?;
+        }
+        writeln!(md)?;
+    }
+    writeln!(
+        md,
+        "Mean episodic return of the deterministic policy (mean over seeds), the paper's second figure of Table 6:\n"
+    )?;
+    write!(md, "| model |")?;
     for n in &counts {
-        write!(md, " {n} obstacles |")?;
+        write!(md, " {n} |")?;
     }
     writeln!(md)?;
-    writeln!(md, "|---|---:|{}", "---:|".repeat(counts.len()))?;
-    let best: BTreeMap<u64, f64> = counts
-        .iter()
-        .map(|&n| {
-            let b = models
-                .iter()
-                .filter_map(|m| cell(m, n).map(|c| c.0))
-                .chain(apf.as_ref().and_then(|a| a.get(&n)).map(|c| c.0))
-                .fold(f64::MIN, f64::max);
-            (n, b)
-        })
-        .collect();
-    let fmt_cell = |c: Option<(f64, f64)>, n: u64| -> String {
-        match c {
-            Some((s, r)) if (s - best[&n]).abs() < 1e-12 => format!("**{:.0}%** ({r:.1})", 100.0 * s),
-            Some((s, r)) => format!("{:.0}% ({r:.1})", 100.0 * s),
-            None => "n/a".into(),
-        }
-    };
+    writeln!(md, "|---|{}", "---:|".repeat(counts.len()))?;
     for m in &models {
-        write!(md, "| {m} | {} |", seeds_of(m))?;
+        write!(md, "| {} |", paper_name(m))?;
         for &n in &counts {
-            write!(md, " {} |", fmt_cell(cell(m, n), n))?;
+            write!(
+                md,
+                " {} |",
+                mean_return(m, n).map_or("n/a".into(), |r| format!("{r:.1}"))
+            )?;
         }
         writeln!(md)?;
     }
     if let Some(a) = &apf {
-        write!(md, "| APF (no learning) | - |")?;
+        write!(md, "| APF (no learning) |")?;
         for &n in &counts {
-            write!(md, " {} |", fmt_cell(a.get(&n).copied(), n))?;
+            write!(
+                md,
+                " {} |",
+                a.get(&n)
+                    .map_or("n/a".into(), |e| format!("{:.1}", e.mean_return))
+            )?;
         }
         writeln!(md)?;
+    }
+    writeln!(md)?;
+
+    // Every seed, unpicked.
+    writeln!(md, "### Every seed at 7 obstacles\n")?;
+    writeln!(
+        md,
+        "Each run's final checkpoint (none picked), {episodes} episodes, with the Wilson 95% interval of its success \
+         rate.\n"
+    )?;
+    writeln!(
+        md,
+        "| model | seed | deterministic | sampled | training success (last 100 episodes) | wall time |"
+    )?;
+    writeln!(md, "|---|---:|---:|---:|---:|---:|")?;
+    let with_wilson = |e: Option<&Evaluated>| {
+        e.map_or("n/a".into(), |e| {
+            if e.success_ci[0].is_nan() {
+                format!("{:.1}%", 100.0 * e.success)
+            } else {
+                format!(
+                    "{:.1}% [{:.1}, {:.1}]",
+                    100.0 * e.success,
+                    100.0 * e.success_ci[0],
+                    100.0 * e.success_ci[1]
+                )
+            }
+        })
+    };
+    for m in &models {
+        for e in &groups[*m] {
+            writeln!(
+                md,
+                "| {} | {} | {} | {} | {:.0}% | {:.0} s |",
+                paper_name(m),
+                e.info.seed,
+                with_wilson(e.deterministic.get(&7)),
+                with_wilson(e.sampled.as_ref().and_then(|t| t.get(&7))),
+                100.0 * e.last("success_rate"),
+                e.last("wall_s")
+            )?;
+        }
     }
     writeln!(md)?;
     if let Ok(text) = std::fs::read_to_string(dir.join("apf.json")) {
@@ -262,7 +589,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
     let training_png = plots.join("training.png");
     let series: Vec<(String, Vec<&MetricsTable>)> = models
         .iter()
-        .map(|m| (m.to_string(), groups[*m].iter().map(|e| &e.metrics).collect()))
+        .map(|m| (paper_name(m), groups[*m].iter().map(|e| &e.metrics).collect()))
         .collect();
     curves_png(
         &training_png,
@@ -284,7 +611,8 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         let g = &groups[*m];
         writeln!(
             md,
-            "| {m} | {} | {:.1} | {:.0}% | {:.0} s |",
+            "| {} | {} | {:.1} | {:.0}% | {:.0} s |",
+            paper_name(m),
             g.len(),
             mean(&g.iter().map(|e| e.last("mean_return")).collect::<Vec<_>>()),
             100.0 * mean(&g.iter().map(|e| e.last("success_rate")).collect::<Vec<_>>()),
@@ -292,6 +620,8 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         )?;
     }
     writeln!(md)?;
+
+    let at7 = |g: &str, mode: Mode| success(g, 7, mode).map_or("n/a".into(), |c| c.percent(false));
 
     // Fig. 10: the FAM ablation.
     let pairs: Vec<(&str, &str)> = [("fam-hgnn", "hgnn"), ("fam-rgcn", "rgcn"), ("fam-gcn", "gcn")]
@@ -303,16 +633,16 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         let series: Vec<(String, Vec<&MetricsTable>)> = pairs
             .iter()
             .flat_map(|(a, b)| [*a, *b])
-            .map(|m| (m.to_string(), groups[m].iter().map(|e| &e.metrics).collect()))
+            .map(|m| (paper_name(m), groups[m].iter().map(|e| &e.metrics).collect()))
             .collect();
         curves_png(&ablation_png, "FAM against no FAM", &series)?;
         writeln!(md, "## The FAM ablation (the paper's Fig. 10)\n")?;
         writeln!(md, "![FAM ablation]({})\n", rel(&ablation_png))?;
         writeln!(
             md,
-            "| pair | with FAM: success at 7 (return) | without FAM | training return, with / without |"
+            "| pair | with FAM: success at 7, deterministic | without FAM | with FAM, sampled | without FAM, sampled | training return, with / without |"
         )?;
-        writeln!(md, "|---|---:|---:|---:|")?;
+        writeln!(md, "|---|---:|---:|---:|---:|---:|")?;
         for (a, b) in &pairs {
             let tr = |g: &str| {
                 mean(
@@ -324,9 +654,13 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
             };
             writeln!(
                 md,
-                "| {a} / {b} | {} | {} | {:.1} / {:.1} |",
-                fmt_cell(cell(a, 7), 7),
-                fmt_cell(cell(b, 7), 7),
+                "| {} / {} | {} | {} | {} | {} | {:.1} / {:.1} |",
+                paper_name(a),
+                paper_name(b),
+                at7(a, Mode::Deterministic),
+                at7(b, Mode::Deterministic),
+                at7(a, Mode::Sampled),
+                at7(b, Mode::Sampled),
                 tr(a),
                 tr(b)
             )?;
@@ -353,10 +687,15 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         if variants.is_empty() || !groups.contains_key("fam-hgnn") {
             continue;
         }
+        // The base FAM-HGNN runs of the seeds the variants were trained with.
+        let variant_seeds: Vec<u64> = variants
+            .iter()
+            .flat_map(|v| groups[*v].iter().map(|e| e.info.seed))
+            .collect();
         let base: Vec<&Experiment> = groups["fam-hgnn"]
             .iter()
             .copied()
-            .filter(|e| e.info.seed == 0)
+            .filter(|e| variant_seeds.contains(&e.info.seed))
             .collect();
         let base_label = if prefix == "readout " {
             "readout eq19 (base)"
@@ -373,23 +712,37 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         let path = plots.join(png);
         curves_png(&path, &format!("FAM-HGNN, {what}"), &series)?;
         writeln!(md, "## {title}\n")?;
-        writeln!(md, "FAM-HGNN, seed 0, every other setting the paper's.\n")?;
+        writeln!(
+            md,
+            "FAM-HGNN, every other setting the paper's; the base row is FAM-HGNN's runs of the variants' seeds.\n"
+        )?;
         writeln!(md, "![{what}]({})\n", rel(&path))?;
         writeln!(
             md,
-            "| {what} | training return (last 100) | success at 7 obstacles (return) |"
+            "| {what} | seeds | training return (last 100) | success at 7 obstacles, deterministic | sampled |"
         )?;
-        writeln!(md, "|---|---:|---:|")?;
+        writeln!(md, "|---|---:|---:|---:|---:|")?;
         let rows = std::iter::once((base_label.to_string(), base.clone()))
             .chain(variants.iter().map(|v| (v.to_string(), groups[*v].clone())));
         for (label, runs) in rows {
-            let success: Vec<(f64, f64)> = runs.iter().filter_map(|e| e.transfer.get(&7).copied()).collect();
+            let at = |mode: Mode| {
+                let v: Vec<f64> = runs
+                    .iter()
+                    .filter_map(|e| match mode {
+                        Mode::Deterministic => Some(&e.deterministic),
+                        Mode::Sampled => e.sampled.as_ref(),
+                    })
+                    .filter_map(|t| t.get(&7).map(|e| e.success))
+                    .collect();
+                OverSeeds::of(&v).map_or("n/a".into(), |c| c.percent(false))
+            };
             writeln!(
                 md,
-                "| {label} | {:.1} | {:.0}% ({:.1}) |",
+                "| {label} | {} | {:.1} | {} | {} |",
+                runs.len(),
                 mean(&runs.iter().map(|e| e.last("mean_return")).collect::<Vec<_>>()),
-                100.0 * mean(&success.iter().map(|s| s.0).collect::<Vec<_>>()),
-                mean(&success.iter().map(|s| s.1).collect::<Vec<_>>()),
+                at(Mode::Deterministic),
+                at(Mode::Sampled),
             )?;
         }
         writeln!(md)?;
@@ -402,7 +755,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         writeln!(
             md,
             "The obstacle count of each training episode drawn from a range (minibatches batched per count), \
-             against the model trained at 7 obstacles only; success (return) at each count, mean over seeds.\n"
+             against the model trained at 7 obstacles only; deterministic success at each count over seeds.\n"
         )?;
         write!(md, "| trained on | seeds |")?;
         for n in &counts {
@@ -415,19 +768,15 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
                 md,
                 "| {} | {} |",
                 if g == "fam-hgnn" {
-                    "fam-hgnn, 7 obstacles"
+                    "FAM-HGNN, 7 obstacles".to_string()
                 } else {
-                    g
+                    g.replacen("fam-hgnn", "FAM-HGNN", 1)
                 },
                 seeds_of(g)
             )?;
             for &n in &counts {
-                let c = cell(g, n);
-                write!(
-                    md,
-                    " {} |",
-                    c.map_or("n/a".into(), |(s, r)| format!("{:.0}% ({r:.1})", 100.0 * s))
-                )?;
+                let c = success(g, n, Mode::Deterministic);
+                write!(md, " {} |", c.map_or("n/a".into(), |c| c.percent(false)))?;
             }
             writeln!(md)?;
         }
@@ -436,53 +785,108 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
 
     // Against the paper's claims, read off the figures above.
     writeln!(md, "## Against the paper's claims\n")?;
-    if let Some((fam_s, fam_r)) = cell("fam-hgnn", 7) {
-        let better: Vec<String> = models
+    writeln!(
+        md,
+        "A method is said to beat another only where the bootstrap 95% intervals of their mean success at 7 \
+         obstacles separate, or where the probability of improvement (the chance that a seed of one beats a seed \
+         of the other, averaged over the obstacle counts both were evaluated at; Agarwal et al. 2021) has a 95% \
+         interval above one half. Otherwise these seeds cannot tell the two apart, and the report says so.\n"
+    )?;
+    let phrase = |v: Verdict, a: &str, b: &str| -> String {
+        match v {
+            Verdict::Ahead => format!("{a} is ahead of {b} (the intervals separate)"),
+            Verdict::LikelyAhead => format!("{a} is likely ahead of {b} (by the probability of improvement)"),
+            Verdict::Unresolved => format!("these seeds cannot tell {a} and {b} apart"),
+            Verdict::LikelyBehind => {
+                format!("**{a} is likely behind {b}** (by the probability of improvement)")
+            }
+            Verdict::Behind => format!("**{a} is behind {b}** (the intervals separate)"),
+            Verdict::TooFewSeeds => format!("fewer than two seeds of {a} or {b}: no claim either way"),
+        }
+    };
+    for &mode in &modes {
+        writeln!(md, "### {}\n", mode.describe())?;
+        // The paper: FAM-HGNN ahead of every other agent.
+        let against: Vec<(&str, Comparison)> = models
             .iter()
-            .filter(|m| **m != "fam-hgnn")
-            .filter_map(|m| cell(m, 7).map(|c| (m, c)))
-            .filter(|(_, (s, r))| *s > fam_s || (*s == fam_s && *r > fam_r))
-            .map(|(m, (s, r))| format!("{m} ({:.0}%, return {r:.1})", 100.0 * s))
+            .copied()
+            .filter(|m| *m != "fam-hgnn")
+            .filter_map(|m| Some((m, compare("fam-hgnn", m, mode)?)))
             .collect();
-        if better.is_empty() {
+        if !against.is_empty() {
+            let verdicts: Vec<Verdict> = against.iter().map(|(_, c)| c.verdict()).collect();
+            let ahead = |v: &Verdict| matches!(v, Verdict::Ahead | Verdict::LikelyAhead);
+            let behind = |v: &Verdict| matches!(v, Verdict::Behind | Verdict::LikelyBehind);
+            let summary = if verdicts.iter().all(ahead) {
+                "holds here".to_string()
+            } else if verdicts.iter().any(behind) {
+                "**does not hold here**: some model is ahead of FAM-HGNN".to_string()
+            } else {
+                "is not settled by these seeds".to_string()
+            };
             writeln!(
                 md,
-                "- At 7 obstacles FAM-HGNN ({:.0}%, return {fam_r:.1}) is at least as good as every other model here, \
-                 as the paper claims.",
-                100.0 * fam_s
+                "- The paper's claim that FAM-HGNN beats every GNN- and MLP-based agent {summary}."
             )?;
-        } else {
+            for (m, c) in &against {
+                let name = paper_name(m);
+                writeln!(
+                    md,
+                    "  - {}: {}.",
+                    phrase(c.verdict(), "FAM-HGNN", &name),
+                    c.describe("FAM-HGNN", &name)
+                )?;
+            }
+        }
+        // The paper: FAM-HGNN ahead of APF too. APF has no seeds: its one
+        // evaluation's Wilson interval stands against the interval over seeds.
+        if let (Some(fam), Some(apf7)) = (success("fam-hgnn", 7, mode), apf.as_ref().and_then(|a| a.get(&7)))
+        {
+            let apf_text = format!(
+                "APF's {:.0}% [{:.0}, {:.0}]",
+                100.0 * apf7.success,
+                100.0 * apf7.success_ci[0],
+                100.0 * apf7.success_ci[1]
+            );
+            let verdict = if fam.seeds < 2 {
+                "one seed of FAM-HGNN: no claim either way"
+            } else if fam.ci.0 > apf7.success_ci[1] {
+                "FAM-HGNN is ahead of APF, as the paper finds"
+            } else if fam.ci.1 < apf7.success_ci[0] {
+                "**FAM-HGNN is behind APF, unlike the paper**"
+            } else {
+                "these seeds cannot tell FAM-HGNN and APF apart"
+            };
             writeln!(
                 md,
-                "- **Disagrees with the paper**: at 7 obstacles FAM-HGNN ({:.0}%, return {fam_r:.1}) is beaten by {}. \
-                 The paper reports FAM-HGNN ahead of every GNN- and MLP-based agent.",
-                100.0 * fam_s,
-                better.join(", ")
+                "- FAM-HGNN against APF at 7 obstacles: {verdict}; {} against {apf_text}.",
+                fam.percent(false)
             )?;
         }
-    }
-    for (a, b) in &pairs {
-        if let (Some((sa, ra)), Some((sb, rb))) = (cell(a, 7), cell(b, 7)) {
-            let helped = sa > sb || (sa == sb && ra > rb);
-            writeln!(
-                md,
-                "- {}: {a} {:.0}% (return {ra:.1}) against {b} {:.0}% (return {rb:.1}) at 7 obstacles.",
-                if helped {
-                    "FAM helps, as the paper finds"
-                } else {
-                    "**FAM does not help here, unlike the paper**"
-                },
-                100.0 * sa,
-                100.0 * sb
-            )?;
+        // The paper: FAM helps every backbone.
+        for (a, b) in &pairs {
+            if let Some(c) = compare(a, b, mode) {
+                let (na, nb) = (paper_name(a), paper_name(b));
+                let verdict = match c.verdict() {
+                    Verdict::Ahead | Verdict::LikelyAhead => "FAM helps here, as the paper finds",
+                    Verdict::Behind | Verdict::LikelyBehind => "**FAM hurts here, unlike the paper**",
+                    Verdict::Unresolved => {
+                        "**FAM's help is not seen here**: the seeds cannot tell them apart"
+                    }
+                    Verdict::TooFewSeeds => "too few seeds to say whether FAM helps",
+                };
+                writeln!(md, "- {na} against {nb}: {verdict}; {}.", c.describe(&na, &nb))?;
+            }
         }
+        writeln!(md)?;
     }
     writeln!(
         md,
-        "- With {} evaluation episodes a success rate's standard error is up to {:.0} points: smaller gaps \
-         between two models are within noise.",
-        first.episodes,
-        100.0 * (0.25 / first.episodes.max(1) as f64).sqrt()
+        "- With {} evaluation episodes a single run's success rate has a Wilson interval of up to ±{:.0} points \
+         (the per-seed table gives each); the intervals over seeds above are wider, as seeds differ more than \
+         evaluations do.",
+        episodes,
+        100.0 * 1.96 * (0.25 / episodes.max(1) as f64).sqrt()
     )?;
     if budget < 300 {
         writeln!(
@@ -502,8 +906,11 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
     writeln!(md, "\n## Runs\n")?;
     writeln!(
         md,
-        "Wall time of each run's training (`wall_s` of its last row); runs went in parallel, one per core, so \
-         each time includes the contention of its neighbours.\n"
+        "Wall time of each run's training (`wall_s` of its last row: summed over the sessions of a resumed run, \
+         its waits between them left out). Runs that went in parallel, one per core, include the contention of their neighbours. All \
+         {} runs together trained for {:.1} hours.\n",
+        experiments.len(),
+        experiments.iter().map(|e| e.last("wall_s")).filter(|w| w.is_finite()).sum::<f64>() / 3600.0
     )?;
     writeln!(md, "| run | iterations | transitions | wall time |")?;
     writeln!(md, "|---|---:|---:|---:|")?;
@@ -521,8 +928,6 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
     Ok(())
 }
 
-/// Return and success against transitions, one coloured mean line and
-/// min-max band per series.
 /// How the APF baseline's episodes end, by obstacle count (`apf.json`, as
 /// `actor eval --json` prints it).
 fn write_apf_outcomes(md: &mut String, apf: &serde_json::Value) -> anyhow::Result<()> {
@@ -557,7 +962,13 @@ fn write_apf_outcomes(md: &mut String, apf: &serde_json::Value) -> anyhow::Resul
     Ok(())
 }
 
-fn curves_png(out: &Path, title: &str, series: &[(String, Vec<&MetricsTable>)]) -> anyhow::Result<()> {
+/// Return and success against transitions, one coloured mean line and
+/// min-max band per series.
+pub(crate) fn curves_png(
+    out: &Path,
+    title: &str,
+    series: &[(String, Vec<&MetricsTable>)],
+) -> anyhow::Result<()> {
     let root = BitMapBackend::new(out, (1000, 820)).into_drawing_area();
     root.fill(&WHITE)?;
     let panels = root.split_evenly((2, 1));
@@ -622,4 +1033,111 @@ fn curves_png(out: &Path, title: &str, series: &[(String, Vec<&MetricsTable>)]) 
     root.present()
         .with_context(|| format!("cannot write {}", out.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Writes one experiment as `scripts/reproduce.sh` leaves it: success
+    /// `at[k]` at obstacle count `counts[k]`, deterministic and sampled.
+    fn experiment(dir: &Path, model: &str, seed: u64, counts: &[u64], at: &[f64]) {
+        let name = format!("{model}-s{seed}");
+        let run = dir.join(&name);
+        std::fs::create_dir_all(&run).unwrap();
+        let info = serde_json::json!({
+            "name": name, "model": model, "seed": seed, "readout": "eq19", "head_sizes": [64],
+            "mixed_obstacles": [], "budget": 300, "episodes": 500, "quick": 0
+        });
+        std::fs::write(run.join("info.json"), info.to_string()).unwrap();
+        std::fs::write(
+            run.join("metrics.csv"),
+            "iteration,transitions,mean_return,success_rate,wall_s\n1,81920,1.0,0.1,10\n2,163840,2.0,0.5,20\n",
+        )
+        .unwrap();
+        let rows: Vec<Value> = counts
+            .iter()
+            .zip(at)
+            .map(|(&n, &s)| {
+                serde_json::json!({
+                    "obstacles": n, "episodes": 500, "success_rate": s, "mean_return": 10.0 * s,
+                    "success_ci": [s - 0.04, s + 0.04]
+                })
+            })
+            .collect();
+        for file in ["transfer.json", "transfer-sample.json"] {
+            let v = serde_json::json!({ "mode": "mean", "rows": rows });
+            std::fs::write(run.join(file), v.to_string()).unwrap();
+        }
+    }
+
+    fn report(dir: &Path) -> String {
+        let out = dir.join("RESULTS.md");
+        write_results(dir, &out, &dir.join("plots")).unwrap();
+        std::fs::read_to_string(out).unwrap()
+    }
+
+    fn study(name: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("results-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let counts = [3, 7];
+        for (seed, s) in [0.90, 0.92, 0.88, 0.95, 0.91].into_iter().enumerate() {
+            experiment(&dir, "fam-hgnn", seed as u64, &counts, &[s, s]);
+        }
+        for (seed, s) in [0.30, 0.42, 0.35, 0.38, 0.33].into_iter().enumerate() {
+            experiment(&dir, "hgnn", seed as u64, &counts, &[s, s]);
+        }
+        // Interleaved with FAM-HGNN's seeds.
+        for (seed, s) in [0.89, 0.93, 0.87, 0.96, 0.90].into_iter().enumerate() {
+            experiment(&dir, "rgcn", seed as u64, &counts, &[s, s]);
+        }
+        experiment(&dir, "mlp", 0, &[7], &[0.99]);
+        let apf = serde_json::json!({"mode": "mean", "policy": "apf", "rows": [
+            {"obstacles": 3, "episodes": 500, "success_rate": 0.9, "mean_return": 9.0, "success_ci": [0.87, 0.92]},
+            {"obstacles": 7, "episodes": 500, "success_rate": 0.5, "mean_return": 5.0, "success_ci": [0.46, 0.54]}
+        ]});
+        std::fs::write(dir.join("apf.json"), apf.to_string()).unwrap();
+        dir
+    }
+
+    #[test]
+    fn a_claim_is_made_only_where_the_seeds_support_it() {
+        let dir = study("unsettled");
+        let md = report(&dir);
+        for needle in [
+            "| FAM-HGNN | 5 |",
+            "| HGNN | 5 |",
+            "| MLP | 1 |",
+            "IQM",
+            "FAM-HGNN is ahead of HGNN (the intervals separate)",
+            "these seeds cannot tell FAM-HGNN and RGCN apart",
+            "fewer than two seeds of FAM-HGNN or MLP: no claim either way",
+            "beats every GNN- and MLP-based agent is not settled by these seeds",
+            "FAM-HGNN against HGNN: FAM helps here, as the paper finds",
+            "P(FAM-HGNN > HGNN) = 1.00 [1.00, 1.00] over 2 obstacle counts",
+            "### sampled actions",
+            "| FAM-HGNN | 3 | 95.0% [91.0, 99.0] |",
+            "FAM-HGNN against APF at 7 obstacles: FAM-HGNN is ahead of APF, as the paper finds",
+            "| APF (no learning) | - |",
+        ] {
+            assert!(md.contains(needle), "no `{needle}` in:\n{md}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_model_ahead_of_fam_hgnn_is_said_to_break_the_claim() {
+        let dir = study("broken");
+        for (seed, s) in [0.97, 0.99, 0.98].into_iter().enumerate() {
+            experiment(&dir, "gcn", seed as u64, &[3, 7], &[s, s]);
+        }
+        let md = report(&dir);
+        for needle in [
+            "**does not hold here**: some model is ahead of FAM-HGNN",
+            "**FAM-HGNN is behind GCN** (the intervals separate)",
+        ] {
+            assert!(md.contains(needle), "no `{needle}` in:\n{md}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -1,0 +1,87 @@
+//! `scripts/seeds.sh --quick` as a user runs it: two seeds of a config
+//! trained side by side, every final checkpoint evaluated in both modes, the
+//! report written, and a second call resuming instead of training again.
+
+use e2e::{bin_dir, root, temp_dir};
+
+fn seeds_quick(out: &std::path::Path, config: &std::path::Path) -> std::process::Output {
+    std::process::Command::new("bash")
+        .arg(root().join("scripts/seeds.sh"))
+        .args(["--quick", "--seeds", "2", "--jobs", "2", "--config"])
+        .arg(config)
+        .arg("--out")
+        .arg(out)
+        .env("FAM_HGNN_BIN", bin_dir())
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn a_quick_seed_study_evaluates_every_final_checkpoint_and_resumes() {
+    let dir = temp_dir("seeds");
+    let config = root().join("configs/paper.toml");
+    let first = seeds_quick(&dir, &config);
+    let stderr = String::from_utf8_lossy(&first.stderr);
+    assert!(first.status.success(), "{stderr}");
+    let study = dir.join("results/seeds/paper");
+    for k in 0..2 {
+        let seed = study.join(format!("seed-{k}"));
+        for file in ["metrics.csv", "config.toml", "final.safetensors"] {
+            assert!(seed.join(file).exists(), "no {file} for seed {k}");
+        }
+        let trained = std::fs::read_to_string(seed.join("config.toml")).unwrap();
+        assert!(
+            trained.contains(&format!("\nseed = {k}")),
+            "seed {k}'s config:\n{trained}"
+        );
+        assert!(
+            trained.contains(&format!("\ninit_seed = {k}")),
+            "seed {k}'s config:\n{trained}"
+        );
+        for (mode, part, count) in [("mean", "7", 7), ("sample", "others", 13)] {
+            let v: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(seed.join(format!("eval-{mode}-{part}.json"))).unwrap(),
+            )
+            .unwrap();
+            let rows = v["rows"].as_array().unwrap();
+            assert!(rows.iter().any(|r| r["obstacles"].as_u64() == Some(count)), "{v}");
+        }
+    }
+    let md = std::fs::read_to_string(dir.join("results/seeds/README.md")).unwrap();
+    for needle in [
+        "## paper",
+        "2 seeds (0, 1), 2 iterations",
+        "| **median** |",
+        "| **IQM [95%]** |",
+        "### sampled actions",
+        "Episodes per seed at each obstacle count: 3: 20, 5: 20, 7: 20",
+    ] {
+        assert!(md.contains(needle), "no `{needle}` in:\n{md}");
+    }
+    assert!(dir.join("results/seeds/seed-curves.png").exists());
+
+    // Again: nothing is trained or evaluated twice.
+    let log = dir.join("runs/seeds/paper/seed-0.log");
+    let before = std::fs::read_to_string(&log).unwrap();
+    let second = seeds_quick(&dir, &config);
+    let stderr = String::from_utf8_lossy(&second.stderr);
+    assert!(second.status.success(), "{stderr}");
+    assert!(stderr.contains("paper seed 1: trained before"), "{stderr}");
+    assert_eq!(
+        std::fs::read_to_string(&log).unwrap(),
+        before,
+        "seed 0 was not trained or evaluated again"
+    );
+}
+
+#[test]
+fn a_config_without_its_own_seed_lines_is_refused_by_name() {
+    let dir = temp_dir("seeds-refused");
+    let config = dir.join("bare.toml");
+    std::fs::write(&config, "[world]\nobstacles = 5\n").unwrap();
+    let out = seeds_quick(&dir, &config);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("needs its own 'seed = '"), "{stderr}");
+    assert!(!dir.join("runs").exists(), "nothing started");
+}
