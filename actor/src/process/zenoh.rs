@@ -19,9 +19,14 @@
 //! `fam-hgnn/join` (outside any run) is the learner's queryable that hands a
 //! connecting actor its slot, the run id and the run's resolved config, so
 //! that an actor host needs the same build, not the same files.
+//!
+//! A remote actor that hears nothing from the learner for
+//! [`SESSION_RENEWAL`] opens a new session and declares its slot's token
+//! again, its environments going on where they are; it gives up only after
+//! the learner timeout without a word.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
@@ -39,6 +44,16 @@ use crate::collector::{env_share, Collector};
 /// Session lease in milliseconds: a peer silent this long is dropped, with
 /// its liveliness tokens (Zenoh's default is 10 s; the issue asks for a few).
 pub const LEASE_MS: u64 = 2000;
+
+/// How long a remote actor's session may go without any word from the
+/// learner (weights, or an answer to the query for them, which it asks every
+/// second while it waits) before the actor takes it for broken and opens a
+/// new one. Zenoh reconnects a lost link by itself, but a session can come
+/// back deaf: after a cut link under load, the learner's clean-up of the old
+/// link was seen to undo the new link's declarations, so that neither the
+/// weights nor the queries reached this side again. A new session is a
+/// new Zenoh id, with nothing of the old one's state.
+pub const SESSION_RENEWAL: Duration = Duration::from_secs(5);
 
 /// The key of the learner's slot queryable.
 pub const JOIN_KEY: &str = "fam-hgnn/join";
@@ -398,16 +413,84 @@ fn join(session: &zenoh::Session, timeout: Duration) -> anyhow::Result<JoinReply
     bail!("the learner refused: {last_refusal}")
 }
 
-/// The latest weights from the learner's queryable, if it answers.
-fn query_weights(session: &zenoh::Session, run: &str) -> Option<Box<WeightsMessage>> {
-    let replies = session
+/// What the learner's weights queryable said.
+enum WeightsAnswer {
+    /// The latest weights.
+    Weights(Box<WeightsMessage>),
+    /// The learner answered, with no weights yet.
+    NoneYet,
+    /// No answer.
+    Silent,
+}
+
+/// Asks the learner's queryable for the latest weights.
+fn query_weights(session: &zenoh::Session, run: &str) -> WeightsAnswer {
+    let Ok(replies) = session
         .get(key(run, "weights"))
         .timeout(Duration::from_millis(500))
         .wait()
-        .ok()?;
-    let reply = replies.recv().ok()?;
-    let sample = reply.result().ok()?;
-    WeightsMessage::from_bytes(&sample.payload().to_bytes()).ok()
+    else {
+        return WeightsAnswer::Silent;
+    };
+    match replies.recv().map(|reply| reply.into_result()) {
+        Ok(Ok(sample)) => match WeightsMessage::from_bytes(&sample.payload().to_bytes()) {
+            Ok(w) => WeightsAnswer::Weights(w),
+            Err(_) => WeightsAnswer::NoneYet,
+        },
+        Ok(Err(_)) => WeightsAnswer::NoneYet,
+        Err(_) => WeightsAnswer::Silent,
+    }
+}
+
+/// The session has had no word from the learner for [`SESSION_RENEWAL`]:
+/// the actor opens a new one.
+#[derive(Debug)]
+struct DeafSession;
+
+impl std::fmt::Display for DeafSession {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "no word from the learner for {SESSION_RENEWAL:?}")
+    }
+}
+
+impl std::error::Error for DeafSession {}
+
+/// The newest weights the subscriber has heard of and this actor has not
+/// taken yet. A newer message replaces an older one, so the run's end (the
+/// highest version) is never lost to a full queue, however many versions
+/// arrive while the actor collects.
+#[derive(Default)]
+struct NewestWeights {
+    slot: Mutex<Option<Box<WeightsMessage>>>,
+    arrived: Condvar,
+}
+
+impl NewestWeights {
+    /// Keeps `w` unless a newer version waits already.
+    fn offer(&self, w: Box<WeightsMessage>) {
+        let mut slot = self.slot.lock().expect("newest weights");
+        if slot.as_ref().is_none_or(|held| w.version >= held.version) {
+            *slot = Some(w);
+            self.arrived.notify_all();
+        }
+    }
+
+    /// Whether the learner has said that the run is finished.
+    fn finished(&self) -> bool {
+        let slot = self.slot.lock().expect("newest weights");
+        slot.as_ref()
+            .is_some_and(|w| w.version == shm_types::FINISHED_VERSION)
+    }
+
+    /// Takes the newest weights, waiting at most `timeout` for some.
+    fn take(&self, timeout: Duration) -> Option<Box<WeightsMessage>> {
+        let slot = self.slot.lock().expect("newest weights");
+        let (mut slot, _) = self
+            .arrived
+            .wait_timeout_while(slot, timeout, |w| w.is_none())
+            .expect("newest weights");
+        slot.take()
+    }
 }
 
 /// A remote actor's side of the Zenoh session: the weights it hears of, and
@@ -417,11 +500,16 @@ struct ZenohLink<'a> {
     run: &'a str,
     actor_id: usize,
     learner_timeout: Duration,
-    weights: crossbeam_channel::Receiver<Box<WeightsMessage>>,
+    weights: Arc<NewestWeights>,
     bad_layout: Arc<AtomicBool>,
     publisher: zenoh::pubsub::Publisher<'a>,
     chunks: Vec<Box<TrajectoryChunk>>,
+    /// When the learner was last heard on any session: past the learner
+    /// timeout the actor gives up.
     learner_seen: Instant,
+    /// When it was last heard on this session: past [`SESSION_RENEWAL`] the
+    /// actor opens a new one.
+    heard_here: Instant,
     poison: bool,
 }
 
@@ -431,7 +519,9 @@ impl ZenohLink<'_> {
     /// actor's token again before this side has the subscriber back, and a
     /// put without a matching subscriber is dropped: the learner would then
     /// wait for chunks that never come while this actor waits for weights.
-    fn wait_for_learner_subscriber(&self) -> anyhow::Result<()> {
+    /// False when the learner finished the run meanwhile: nothing is sent
+    /// then, and the next wait for weights reads the end.
+    fn wait_for_learner_subscriber(&self) -> anyhow::Result<bool> {
         let started = Instant::now();
         while !self
             .publisher
@@ -440,16 +530,22 @@ impl ZenohLink<'_> {
             .map_err(zenoh_error)?
             .matching()
         {
-            if started.elapsed() > self.learner_timeout {
+            if self.weights.finished() {
+                return Ok(false);
+            }
+            if self.learner_seen.elapsed() > self.learner_timeout {
                 bail!(
                     "the learner of run {} has not been reachable for {:?}; this actor stops",
                     self.run,
                     self.learner_timeout
                 );
             }
+            if started.elapsed() > SESSION_RENEWAL {
+                return Err(DeafSession.into());
+            }
             std::thread::sleep(Duration::from_millis(10));
         }
-        Ok(())
+        Ok(true)
     }
 }
 
@@ -467,18 +563,22 @@ impl ActorLink for ZenohLink<'_> {
                     self.run
                 );
             }
-            let first = self.weights.recv_timeout(Duration::from_millis(100)).ok();
-            let mut newest = first
-                .into_iter()
-                .chain(self.weights.try_iter())
-                .max_by_key(|w| w.version);
+            let mut newest = self.weights.take(Duration::from_millis(100));
             // A late or reconnected actor may have missed the latest put: ask for it.
             if newest.is_none() && last_query.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
                 last_query = Some(Instant::now());
-                newest = query_weights(self.session, self.run);
+                match query_weights(self.session, self.run) {
+                    WeightsAnswer::Weights(w) => newest = Some(w),
+                    WeightsAnswer::NoneYet => {
+                        self.learner_seen = Instant::now();
+                        self.heard_here = Instant::now();
+                    }
+                    WeightsAnswer::Silent => {}
+                }
             }
             if let Some(w) = newest {
                 self.learner_seen = Instant::now();
+                self.heard_here = Instant::now();
                 if w.version == shm_types::FINISHED_VERSION {
                     crate::say!("remote actor {}: the learner finished the run", self.actor_id);
                     return Ok(WeightsEvent::Finished);
@@ -494,6 +594,9 @@ impl ActorLink for ZenohLink<'_> {
                     self.run,
                     self.learner_timeout
                 );
+            }
+            if self.heard_here.elapsed() > SESSION_RENEWAL {
+                return Err(DeafSession.into());
             }
         }
     }
@@ -517,9 +620,14 @@ impl ActorLink for ZenohLink<'_> {
         if self.chunks[env].header.len == 0 {
             return Ok(());
         }
-        self.wait_for_learner_subscriber()?;
+        let learner_there = self.wait_for_learner_subscriber()?;
         let (first_env, share) = (self.chunks[0].header.env_id, self.chunks.len());
         let chunk = &mut self.chunks[env];
+        if !learner_there {
+            chunk.header.seq += 1;
+            chunk.header.len = 0;
+            return Ok(());
+        }
         chunk.header.next_value = next_value;
         chunk.header.sent_at_ns = shm_types::monotonic_ns();
         if self.poison && env == 0 && chunk.header.seq == 0 {
@@ -560,34 +668,6 @@ pub fn run_remote_actor(opts: &RemoteOptions) -> anyhow::Result<ActorExit> {
     }
     let config = Config::from_toml(&slot.config).context("the learner's config")?;
     let (run, k) = (slot.run.as_str(), slot.actor_id);
-    let _token = session
-        .liveliness()
-        .declare_token(key(run, &format!("actors/{k}")))
-        .wait()
-        .map_err(zenoh_error)?;
-
-    // The newest weights, from the subscriber or from a query.
-    let (tx, weights) = crossbeam_channel::bounded::<Box<WeightsMessage>>(8);
-    let bad_layout = Arc::new(AtomicBool::new(false));
-    let flag = bad_layout.clone();
-    let _weights_sub = session
-        .declare_subscriber(key(run, "weights"))
-        .callback(
-            move |sample| match WeightsMessage::from_bytes(&sample.payload().to_bytes()) {
-                Ok(w) => {
-                    let _ = tx.try_send(w);
-                }
-                Err(_) => flag.store(true, Ordering::Relaxed),
-            },
-        )
-        .wait()
-        .map_err(zenoh_error)?;
-    let publisher = session
-        .declare_publisher(key(run, "chunks"))
-        .congestion_control(CongestionControl::Block)
-        .wait()
-        .map_err(zenoh_error)?;
-
     let share = env_share(config.ppo.n_envs, slot.actors, k);
     let mut collector = Collector::new(&config, share.clone(), k as u64)?;
     let model = ActorCritic::new(&config.model)?;
@@ -596,20 +676,134 @@ pub fn run_remote_actor(opts: &RemoteOptions) -> anyhow::Result<ActorExit> {
         opts.connect,
         config.run.seed
     );
-    let mut link = ZenohLink {
-        session: &session,
-        run,
-        actor_id: k,
-        learner_timeout: opts.learner_timeout,
-        weights,
-        bad_layout,
-        publisher,
-        chunks: (0..collector.len())
-            // SAFETY: every bit pattern of a chunk is valid.
-            .map(|_| unsafe { Box::<TrajectoryChunk>::new_zeroed().assume_init() })
-            .collect(),
-        learner_seen: Instant::now(),
-        poison: opts.poison,
-    };
-    run_actor_loop(&mut link, &mut collector, &model, k, config.ppo.n_steps)
+    let mut session = session;
+    let mut learner_seen = Instant::now();
+    loop {
+        let acting = Acting {
+            session: &session,
+            run,
+            actor_id: k,
+            n_steps: config.ppo.n_steps,
+            opts,
+        };
+        match acting.act(&mut collector, &model, &mut learner_seen) {
+            Err(e) if e.is::<DeafSession>() => {
+                crate::say!(
+                    "remote actor {k}: {e}; it opens a new session to {} (its environments go on where they are)",
+                    opts.connect
+                );
+                drop(session);
+                let left = opts.learner_timeout.saturating_sub(learner_seen.elapsed());
+                session = connect_session(&opts.connect, &opts.security, left).with_context(|| {
+                    format!(
+                        "the learner of run {run} has been unreachable for {:?}",
+                        opts.learner_timeout
+                    )
+                })?;
+            }
+            exit => return exit,
+        }
+    }
+}
+
+/// One session's part of a remote actor's work: its declarations (the
+/// liveliness token of its slot, the weights subscriber, the chunk
+/// publisher) and the actor loop over them.
+struct Acting<'a> {
+    session: &'a zenoh::Session,
+    run: &'a str,
+    actor_id: usize,
+    n_steps: usize,
+    opts: &'a RemoteOptions,
+}
+
+impl Acting<'_> {
+    /// Acts until the run ends, the process is asked to stop, or an error
+    /// ([`DeafSession`] among them). `learner_seen` carries over sessions.
+    fn act(
+        &self,
+        collector: &mut Collector,
+        model: &ActorCritic,
+        learner_seen: &mut Instant,
+    ) -> anyhow::Result<ActorExit> {
+        let (session, run, k) = (self.session, self.run, self.actor_id);
+        let _token = session
+            .liveliness()
+            .declare_token(key(run, &format!("actors/{k}")))
+            .wait()
+            .map_err(zenoh_error)?;
+
+        // The newest weights, from the subscriber or from a query.
+        let weights = Arc::new(NewestWeights::default());
+        let heard = weights.clone();
+        let bad_layout = Arc::new(AtomicBool::new(false));
+        let flag = bad_layout.clone();
+        let _weights_sub = session
+            .declare_subscriber(key(run, "weights"))
+            .callback(
+                move |sample| match WeightsMessage::from_bytes(&sample.payload().to_bytes()) {
+                    Ok(w) => heard.offer(w),
+                    Err(_) => flag.store(true, Ordering::Relaxed),
+                },
+            )
+            .wait()
+            .map_err(zenoh_error)?;
+        let publisher = session
+            .declare_publisher(key(run, "chunks"))
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .map_err(zenoh_error)?;
+
+        let mut link = ZenohLink {
+            session,
+            run,
+            actor_id: k,
+            learner_timeout: self.opts.learner_timeout,
+            weights,
+            bad_layout,
+            publisher,
+            chunks: (0..collector.len())
+                // SAFETY: every bit pattern of a chunk is valid.
+                .map(|_| unsafe { Box::<TrajectoryChunk>::new_zeroed().assume_init() })
+                .collect(),
+            learner_seen: *learner_seen,
+            heard_here: Instant::now(),
+            poison: self.opts.poison,
+        };
+        let exit = run_actor_loop(&mut link, collector, model, k, self.n_steps);
+        *learner_seen = link.learner_seen;
+        exit
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_run_s_end_is_kept_however_many_versions_arrive_before_it_is_taken() {
+        let newest = NewestWeights::default();
+        for version in 1..=20 {
+            newest.offer(WeightsMessage::boxed(version, 0, &[]));
+        }
+        newest.offer(WeightsMessage::boxed(shm_types::FINISHED_VERSION, 0, &[]));
+        // A late copy of an older version does not replace it.
+        newest.offer(WeightsMessage::boxed(7, 0, &[]));
+        let taken = newest.take(Duration::ZERO).map(|w| w.version);
+        assert_eq!(taken, Some(shm_types::FINISHED_VERSION));
+        assert!(newest.take(Duration::from_millis(1)).is_none(), "taken once");
+    }
+
+    #[test]
+    fn a_waiting_actor_wakes_when_weights_arrive() {
+        let newest = Arc::new(NewestWeights::default());
+        let sender = newest.clone();
+        let put = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(20));
+            sender.offer(WeightsMessage::boxed(3, 0, &[]));
+        });
+        let taken = newest.take(Duration::from_secs(10)).map(|w| w.version);
+        put.join().unwrap();
+        assert_eq!(taken, Some(3));
+    }
 }

@@ -155,6 +155,8 @@ pub struct Gather {
     stale: usize,
     latency: Histogram<u64>,
     actor_wait_ns: Vec<Option<u64>>,
+    /// When each actor's last chunk of this version was accepted.
+    last_accepted: Vec<Option<Instant>>,
     started: Instant,
 }
 
@@ -175,6 +177,7 @@ impl Gather {
             stale: 0,
             latency: Histogram::new(3).expect("3 significant digits are valid"),
             actor_wait_ns: vec![None; actors],
+            last_accepted: vec![None; actors],
             started: Instant::now(),
         }
     }
@@ -217,6 +220,9 @@ impl Gather {
         if let Some(wait) = self.actor_wait_ns.get_mut(h.actor_id as usize) {
             wait.get_or_insert(h.weights_wait_ns);
         }
+        if let Some(at) = self.last_accepted.get_mut(h.actor_id as usize) {
+            *at = Some(Instant::now());
+        }
         for (j, t) in chunk.valid().iter().enumerate() {
             let step = seq * CHUNK_CAPACITY + j;
             if step < self.n_steps {
@@ -257,6 +263,18 @@ impl Gather {
             self.missing[e] |= !self.done[e];
         }
         true
+    }
+
+    /// How long actor `actor` has sent nothing of this collection: since its
+    /// last accepted chunk, or since the collection began. An actor that is
+    /// connected but silent this long has lost its chunks on the way.
+    pub fn silent_for(&self, actor: usize) -> Duration {
+        self.last_accepted
+            .get(actor)
+            .copied()
+            .flatten()
+            .unwrap_or(self.started)
+            .elapsed()
     }
 
     /// Whether some environment of `share` is still awaited.
@@ -528,6 +546,25 @@ mod tests {
         assert_eq!(g.rejected[0].actor, Some(1));
         assert_eq!(g.rejected[0].chunks, 3, "two bad ones and a repeat");
         assert!(g.done[2], "the good chunk counted");
+    }
+
+    #[test]
+    fn an_actor_s_silence_counts_from_its_last_accepted_chunk() {
+        let mut buffer = RolloutBuffer::new(4, 3, 7);
+        let mut g = Gather::new(0, &buffer, rules());
+        std::thread::sleep(Duration::from_millis(30));
+        assert!(g.silent_for(1) >= Duration::from_millis(30), "since the start");
+        // A refused chunk is no word of this collection.
+        let mut bad = chunk(3);
+        bad.transitions[1].reward = f32::NAN;
+        g.accept(&bad, &mut buffer).unwrap();
+        assert!(g.silent_for(1) >= Duration::from_millis(30));
+        g.accept(&chunk(3), &mut buffer).unwrap();
+        assert!(g.silent_for(1) < Duration::from_millis(30), "since its chunk");
+        assert!(
+            g.silent_for(0) >= Duration::from_millis(30),
+            "the other actor said nothing"
+        );
     }
 
     #[test]

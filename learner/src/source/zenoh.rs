@@ -35,6 +35,14 @@ use crate::train::stop::{self, Interrupted};
 /// its liveliness token shows.
 const SLOT_RESERVATION: Duration = Duration::from_secs(10);
 
+/// How long the learner stays at the end of a run for its remote actors to
+/// read that it finished and leave.
+const FINISH_LINGER: Duration = Duration::from_secs(10);
+
+/// How long it stays at least: an actor that missed the put asks the
+/// queryable once a second while it waits for weights.
+const FINISH_QUERY_WINDOW: Duration = Duration::from_millis(1500);
+
 /// The remote slots: which have a live token, which were just handed out.
 #[derive(Debug)]
 struct Slots {
@@ -196,9 +204,13 @@ impl ZenohSource {
             .declare_queryable(&weights_key)
             .callback(move |query| {
                 let bytes = latest.lock().expect("latest weights").clone();
-                if !bytes.is_empty() {
-                    let _ = query.reply(&answer_key, bytes).wait();
-                }
+                // An answer either way: a remote actor takes a session
+                // without answers for broken.
+                let _ = if bytes.is_empty() {
+                    query.reply_err("no weights yet").wait()
+                } else {
+                    query.reply(&answer_key, bytes).wait()
+                };
             })
             .wait()
             .map_err(zenoh_error)?;
@@ -275,6 +287,18 @@ impl ZenohSource {
             let k = self.local_actors + slot;
             let share = env_share(self.n_envs, actors, k);
             match seen.observe(alive[slot], self.absent_after) {
+                // Connected, and silent as long as an absent actor may be:
+                // its chunks were lost on the way (a link that came back can
+                // lose what was in flight), and it waits for newer weights.
+                Verdict::Alive if gather.awaits(share.clone()) && gather.silent_for(k) > self.absent_after => {
+                    actor::say!(
+                        "learner: remote actor {k} of run {} is connected but has sent nothing of this iteration \
+                         for {:?}; this iteration goes on without environments {share:?}",
+                        self.run,
+                        self.absent_after
+                    );
+                    gather.give_up(share);
+                }
                 Verdict::Alive | Verdict::Waiting => {}
                 Verdict::Back => actor::say!("learner: remote actor {k} of run {} is back", self.run),
                 Verdict::Lost => actor::say!(
@@ -367,9 +391,13 @@ impl TransitionSource for ZenohSource {
             local.finish()?;
         }
         self.publish_remote(shm_types::FINISHED_VERSION, 0, &[])?;
-        // Stay until the remote actors have read it and left (a few seconds at most).
-        let deadline = Instant::now() + Duration::from_secs(3);
-        while Instant::now() < deadline && self.alive().iter().any(|&a| a) {
+        // Stay until the remote actors have read it and left, at most
+        // FINISH_LINGER, and at least long enough for an actor that missed
+        // the put to ask the queryable (it asks every second while it waits).
+        let started = Instant::now();
+        while started.elapsed() < FINISH_LINGER
+            && (started.elapsed() < FINISH_QUERY_WINDOW || self.alive().iter().any(|&a| a))
+        {
             std::thread::sleep(WAIT_SLICE / 2);
         }
         Ok(())
