@@ -124,8 +124,13 @@ for ((k = 0; k < actors; k++)); do
   pids+=("$!")
 done
 
-status=0
-wait "$learner" || status=$?
+# A trapped signal interrupts `wait` (status 128 + signal) while the learner
+# still checkpoints: wait again until it has exited.
+while :; do
+  status=0
+  wait "$learner" || status=$?
+  kill -0 "$learner" 2>/dev/null || break
+done
 if [ "$stopping" = 1 ] && [ "$status" = 0 ]; then status=130; fi
 # The actors leave on the learner's finish signal, or on noticing it is gone.
 for p in "${pids[@]:1}"; do

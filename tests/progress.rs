@@ -163,6 +163,41 @@ fn closing_the_terminal_stops_the_run_cleanly_and_it_resumes() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
+/// A Ctrl-C or hang-up reaches the learner twice, from the terminal and
+/// through launch.sh, a moment apart: that is one stop, with its checkpoint
+/// and its line in train.log, not the second request that exits at once.
+#[test]
+fn a_stop_request_that_arrives_twice_is_one_clean_stop() {
+    let dir = temp_dir("twice");
+    let config = small_config(&dir, 2, 1000, 50);
+    let run_dir = dir.join("run");
+    let mut learner = e2e::command("learner")
+        .args(["train", "--config", config.to_str().unwrap(), "--run-dir"])
+        .arg(&run_dir)
+        .arg("--no-progress")
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_until(Duration::from_secs(60), "the first iteration", || {
+        !metrics(&run_dir).is_empty()
+    });
+    let pid = learner.id() as libc::pid_t;
+    for signal in [libc::SIGTERM, libc::SIGINT] {
+        // SAFETY: kill(2) on our own child, which has not been waited for.
+        assert_eq!(unsafe { libc::kill(pid, signal) }, 0);
+    }
+    let status = e2e::wait_for(
+        &mut learner,
+        Duration::from_secs(30),
+        "the learner after the stop",
+    );
+    let log = std::fs::read_to_string(run_dir.join("train.log")).unwrap();
+    assert!(status.success(), "{status}: {log}");
+    assert!(log.contains("stopped by a signal"), "{log}");
+    assert!(metrics(&run_dir).len() < 50, "the run was stopped, not finished");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
 #[test]
 fn piped_it_prints_log_lines_with_a_dash_before_the_first_episode() {
     let dir = temp_dir("piped");

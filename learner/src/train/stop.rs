@@ -1,14 +1,22 @@
 //! Ctrl-C, SIGTERM and SIGHUP as a request to stop: the training loop
 //! finishes or abandons the iteration in progress, checkpoints the last
-//! complete one, and returns. A second signal while the first is pending
-//! exits at once.
+//! complete one, and returns. A second request, [`SECOND_REQUEST_AFTER`] or
+//! more after the first, exits at once.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
 
+use anyhow::Context;
 use signal_hook::consts::{SIGINT, SIGTERM};
+use signal_hook::iterator::Signals;
 
 static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
+
+/// Signals closer than this to the first are the same request: a terminal's
+/// Ctrl-C or hang-up reaches the learner both from the terminal and through
+/// `launch.sh`, which passes it on.
+pub const SECOND_REQUEST_AFTER: Duration = Duration::from_secs(1);
 
 /// A collection or update abandoned on a stop request.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
@@ -25,10 +33,26 @@ pub fn install() -> anyhow::Result<()> {
     actor::process::transport::catch_termination_requests()?;
     let flag = FLAG.get_or_init(|| Arc::new(AtomicBool::new(false)));
     for signal in [SIGINT, SIGTERM] {
-        // The order matters: the second signal exits because the first set the flag.
-        signal_hook::flag::register_conditional_shutdown(signal, 130, flag.clone())?;
+        // Set in the handler itself: a loop checking between steps sees it at once.
         signal_hook::flag::register(signal, flag.clone())?;
     }
+    let mut signals = Signals::new([SIGINT, SIGTERM])?;
+    std::thread::Builder::new()
+        .name("stop-requests".into())
+        .spawn(move || {
+            let mut first: Option<Instant> = None;
+            for _ in signals.forever() {
+                match first {
+                    None => first = Some(Instant::now()),
+                    Some(at) if at.elapsed() >= SECOND_REQUEST_AFTER => {
+                        actor::say!("learner: a second stop request: exiting without a checkpoint");
+                        std::process::exit(130);
+                    }
+                    Some(_) => {}
+                }
+            }
+        })
+        .context("cannot start the thread that watches for stop requests")?;
     Ok(())
 }
 
