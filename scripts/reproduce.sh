@@ -22,6 +22,7 @@
 #   --no-studies     only the models: no readout / embedding studies, no mixed-size training
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
+. "$root/scripts/lib.sh"
 quick=0
 seeds=2
 models="fam-hgnn,hgnn,rgcn,fam-rgcn,gcn,fam-gcn,gat,mlp"
@@ -107,16 +108,11 @@ run_one() {
   local name="$1" dir="$runs/$1" done_dir="$exp/$1"
   local log="$runs/$name.log"
   # A run committed at this budget (its final checkpoint) is trained.
-  if [ -f "$done_dir/final.safetensors" ] && grep -q "\"budget\": $budget," "$done_dir/info.json" 2>/dev/null; then
+  if finished "$done_dir" "$budget" && grep -q "\"budget\": $budget," "$done_dir/info.json" 2>/dev/null; then
     say "$name: trained before ($budget iterations, $done_dir)"
   else
-    if [ -f "$dir/checkpoints/latest.safetensors" ]; then
-      "$bin/learner" train --run-dir "$dir" --resume --stop-after "$budget" --no-progress >> "$log" 2>&1
-    else
-      # A start that died before its first checkpoint left nothing to resume.
-      rm -rf "$dir"
-      "$bin/learner" train --config "$runs/$name.toml" --run-dir "$dir" --stop-after "$budget" --no-progress >> "$log" 2>&1
-    fi || { say "training $name failed; see $log"; return 1; }
+    train_to "$bin" "$dir" "$runs/$name.toml" "$budget" "$log" \
+      || { say "training $name did not finish; see $log"; return 1; }
     mkdir -p "$done_dir"
     cp "$dir/metrics.csv" "$done_dir/metrics.csv"
     cp "$dir/config.toml" "$done_dir/config.toml"
@@ -141,7 +137,7 @@ run_one() {
   done
   say "$name: evaluated ($episodes episodes a count, mean and sample)"
 }
-export -f run_one say
+export -f run_one say last_iteration config_iterations finished train_to
 export runs exp bin budget episodes
 
 names="$(experiments)"

@@ -22,6 +22,7 @@
 # built binaries (default: a release build of this checkout).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
+. "$root/scripts/lib.sh"
 
 config="" seeds=10 out="$root" jobs="$(nproc)" quick=0
 while [ $# -gt 0 ]; do
@@ -44,9 +45,9 @@ grep -q '^seed = ' "$config" && grep -q '^init_seed = ' "$config" \
   || { echo "seeds.sh: $config needs its own 'seed = ' ([run]) and 'init_seed = ' ([model]) lines to set per seed" >&2; exit 2; }
 config="$(cd "$(dirname "$config")" && pwd)/$(basename "$config")"
 name="$(basename "$config" .toml)"
-at7=1000 others=500 stop=()
+at7=1000 others=500 target=""
 if [ "$quick" = 1 ]; then
-  at7=20 others=20 stop=(--stop-after 2)
+  at7=20 others=20 target=2
 fi
 mkdir -p "$out"
 out="$(cd "$out" && pwd)"
@@ -71,16 +72,11 @@ one_seed() {
   if [ "$quick" = 1 ]; then
     sed -i -e "s|^n_steps = .*|n_steps = 1024|" "$cfg"
   fi
-  if [ -f "$done_dir/final.safetensors" ]; then
+  if finished "$done_dir" "${target:-$(config_iterations "$done_dir/config.toml")}"; then
     say "$name seed $k: trained before ($done_dir)"
   else
-    if [ -f "$dir/checkpoints/latest.safetensors" ]; then
-      "$bin/learner" train --run-dir "$dir" --resume "${stop[@]}" --no-progress >> "$log" 2>&1
-    else
-      # A start that died before its first checkpoint left nothing to resume.
-      rm -rf "$dir"
-      "$bin/learner" train --config "$cfg" --run-dir "$dir" "${stop[@]}" --no-progress >> "$log" 2>&1
-    fi || { say "training $name seed $k failed; see $log"; return 1; }
+    train_to "$bin" "$dir" "$cfg" "$target" "$log" \
+      || { say "training $name seed $k did not finish; see $log"; return 1; }
     mkdir -p "$done_dir"
     cp "$dir/metrics.csv" "$dir/config.toml" "$done_dir/"
     cp "$dir/checkpoints/latest.safetensors" "$done_dir/final.safetensors"
@@ -102,13 +98,12 @@ one_seed() {
   done
   say "$name seed $k: evaluated ($at7 episodes at 7 obstacles, $others at the others; mean and sample)"
 }
-export -f one_seed say
-export name config runs study bin quick at7 others
-export STOP="${stop[*]:-}"
+export -f one_seed say last_iteration config_iterations finished train_to
+export name config runs study bin quick at7 others target
 
 say "$name: seeds 0..$((seeds - 1)), $jobs at a time; runs in $runs"
-# Each seed in its own shell (xargs), the stop flag passed as a string.
-seq 0 $((seeds - 1)) | xargs -P "$jobs" -I{} bash -c 'stop=($STOP); one_seed "$@"' _ {}
+# Each seed in its own shell (xargs).
+seq 0 $((seeds - 1)) | xargs -P "$jobs" -I{} bash -c 'one_seed "$@"' _ {}
 
 "$bin/learner" seeds-report --dir "$study" --out "$study/README.md"
 say "wrote $study/README.md"

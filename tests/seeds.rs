@@ -85,3 +85,51 @@ fn a_config_without_its_own_seed_lines_is_refused_by_name() {
     assert!(stderr.contains("needs its own 'seed = '"), "{stderr}");
     assert!(!dir.join("runs").exists(), "nothing started");
 }
+
+/// A learner stopped by a signal exits cleanly (status 0) short of its last
+/// iteration: the scripts' `train_to` (scripts/lib.sh) says so and fails, and
+/// `finished` does not take such a run for a trained one, so that a study
+/// resumes it instead of evaluating and committing it.
+#[test]
+fn a_run_stopped_short_is_not_taken_for_a_finished_one() {
+    let dir = temp_dir("stopped-short");
+    let bin = dir.join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    // A learner that trains one iteration, as one stopped by a signal after it.
+    let learner = bin.join("learner");
+    std::fs::write(
+        &learner,
+        "#!/usr/bin/env bash\nwhile [ \"$1\" != --run-dir ]; do shift; done\nmkdir -p \"$2\"\n\
+         printf 'iteration,transitions\\n1,8\\n' > \"$2/metrics.csv\"\n\
+         printf 'iterations = 300\\n' > \"$2/config.toml\"\n",
+    )
+    .unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&learner, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let run = |script: &str| {
+        std::process::Command::new("bash")
+            .arg("-c")
+            .arg(format!(". {}/scripts/lib.sh; {script}", root().display()))
+            .current_dir(&dir)
+            .output()
+            .unwrap()
+    };
+    for target in ["2", ""] {
+        let out = run(&format!("train_to bin run none.toml '{target}' log"));
+        assert!(
+            !out.status.success(),
+            "a run stopped at iteration 1 passed for finished"
+        );
+        let log = std::fs::read_to_string(dir.join("log")).unwrap();
+        let want = if target.is_empty() { "of 300" } else { "of 2" };
+        assert!(log.contains(&format!("stopped at iteration 1 {want}")), "{log}");
+    }
+    std::fs::write(dir.join("run/final.safetensors"), b"").unwrap();
+    assert!(!run("finished run 300").status.success());
+    assert!(run("finished run 1").status.success());
+    assert_eq!(
+        String::from_utf8_lossy(&run("last_iteration run").stdout).trim(),
+        "1"
+    );
+    std::fs::remove_dir_all(dir).unwrap();
+}

@@ -1,0 +1,42 @@
+# Sourced by reproduce.sh and seeds.sh: one run trained to its end, resumably.
+
+# The last iteration in DIR/metrics.csv (0 before the first).
+last_iteration() {
+  local last
+  last="$(tail -n 1 "$1/metrics.csv" 2>/dev/null | cut -d, -f1)"
+  case "$last" in '' | *[!0-9]*) echo 0 ;; *) echo "$last" ;; esac
+}
+
+# The iteration count of a resolved config (a run directory's config.toml).
+config_iterations() {
+  sed -n 's/^iterations = \([0-9][0-9]*\)$/\1/p' "$1" 2>/dev/null | head -n 1
+}
+
+# finished DIR TARGET: DIR holds a final checkpoint of a run that reached
+# iteration TARGET.
+finished() {
+  [ -f "$1/final.safetensors" ] && [ "$(last_iteration "$1")" = "$2" ]
+}
+
+# train_to BIN DIR CONFIG TARGET LOG: trains the run in DIR up to iteration
+# TARGET, from its latest checkpoint, or from CONFIG where it has none (an
+# empty TARGET: the config's own count). Fails unless the run got there: a
+# learner stopped by a signal exits cleanly, with status 0, short of it.
+train_to() {
+  local bin="$1" dir="$2" config="$3" target="$4" log="$5" stop=()
+  [ -n "$target" ] && stop=(--stop-after "$target")
+  if [ -f "$dir/checkpoints/latest.safetensors" ]; then
+    "$bin/learner" train --run-dir "$dir" --resume "${stop[@]}" --no-progress >> "$log" 2>&1 || return 1
+  else
+    # A start that died before its first checkpoint left nothing to resume.
+    rm -rf "$dir"
+    "$bin/learner" train --config "$config" --run-dir "$dir" "${stop[@]}" --no-progress >> "$log" 2>&1 || return 1
+  fi
+  [ -n "$target" ] || target="$(config_iterations "$dir/config.toml")"
+  local reached
+  reached="$(last_iteration "$dir")"
+  if [ "$reached" != "$target" ]; then
+    echo "stopped at iteration $reached of $target: run the script again to resume" >> "$log"
+    return 1
+  fi
+}
