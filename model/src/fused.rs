@@ -17,9 +17,7 @@ use shm_types::NODE_FEATURES;
 
 use crate::config::Activation;
 
-const LANES: usize = 8;
-type L = [f32; LANES];
-const ZERO: L = [0.0; LANES];
+use crate::lanes::{fma_lanes, fma_scalar, L, LANES, ZERO};
 
 /// Offsets of one layer's parameters in the flat vector (the `ParamSet`
 /// order: message weight and bias of edge types 0..7, then self-loop weight
@@ -96,27 +94,6 @@ impl FusedGnn {
     fn last_out(&self) -> usize {
         self.layers.last().map_or(NODE_FEATURES, |l| l.out)
     }
-}
-
-/// `d += a * b`, lane by lane. Through a local copy, so that the compiler
-/// sees a register-sized value and vectorises it (in place, it may not).
-#[inline(always)]
-fn fma_lanes(d: &mut L, a: &L, b: &L) {
-    let mut t = *d;
-    for l in 0..LANES {
-        t[l] += a[l] * b[l];
-    }
-    *d = t;
-}
-
-/// `d += a * b` with a scalar `a`.
-#[inline(always)]
-fn fma_scalar(d: &mut L, a: f32, b: &L) {
-    let mut t = *d;
-    for l in 0..LANES {
-        t[l] += a * b[l];
-    }
-    *d = t;
 }
 
 /// `acc[j] += sum_i w[j * inp + i] * x[i]` for `j < out` (times `scale`,

@@ -12,9 +12,11 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rand::Rng;
 use rand_pcg::Pcg64Mcg;
 use shm_types::NODE_FEATURES;
+use wide::f32x8 as V;
 
 use crate::batch::GraphBatch;
 use crate::config::{Activation, ModelConfig};
+use crate::lanes::{load_group, store_group, L, LANES};
 use crate::ops;
 use crate::params::{xavier_uniform, ParamSet};
 
@@ -112,65 +114,327 @@ impl GatLayer {
             .reshape((b * n, inp))?
             .matmul(&self.w.t()?)?
             .reshape((b, n, heads, out))?;
-        let mixed = z.apply_op3(
+        let merged = z.apply_op3(
             &self.a_src.contiguous()?,
             &self.a_dst.contiguous()?,
-            GatAttention::default(),
+            GatAttention::new(self.concat),
         )?;
-        let merged = if self.concat {
-            mixed.reshape((b, n, heads * out))?
-        } else {
-            mixed.mean(2)?
-        };
-        merged.broadcast_add(&self.bias)
+        let width = merged.dims3()?.2;
+        ops::add_bias(&merged.reshape((b * n, width))?, &self.bias)?.reshape((b, n, width))
     }
 }
 
-/// Scores, softmax over the sources and the weighted sum of one GAT layer in
-/// one pass (candle's broadcasts over `[B, N, N, heads, F]` were 20 times
-/// slower): `(z [B, N, H, F], a_src [H, F], a_dst [H, F]) -> [B, N, H, F]`,
-/// with a hand-written backward for all three.
-#[derive(Default)]
+/// Scores, softmax over the sources, the weighted sum and the heads' merge
+/// of one GAT layer in one pass, eight graphs side by side in the lanes of
+/// an `f32x8`: `(z [B, N, H, F], a_src [H, F], a_dst [H, F]) -> [B, N, W]`,
+/// `W` being `H * F` (concatenated heads) or `F` (their mean), with a
+/// hand-written backward for all three inputs. Per graph this is a few
+/// thousand multiply-adds on rows of eight to ten values: one graph at a
+/// time they neither vectorise nor amortise candle's per-op cost. The lanes
+/// are `wide`'s explicit vectors: the compiler's own vectorisation of these
+/// short loops over `[f32; 8]` shuffled values between lanes instead.
 struct GatAttention {
-    /// The forward pass's attention of every graph, for the backward of the
+    concat: bool,
+    /// The forward pass's attention of every group, for the backward of the
     /// same application (each application builds its own op).
-    cache: std::sync::Mutex<Option<Vec<GraphAttention>>>,
+    cache: std::sync::Mutex<Option<Vec<GroupAttention>>>,
 }
 
-/// One graph's `(alpha, e)`, as [`gat_alpha`] returns them.
-type GraphAttention = (Vec<f32>, Vec<f32>);
+/// One group's attention `alpha[(v * n + u) * h + k]` (source `v`, node
+/// `u`, head `k`). The backward recomputes the scores (for the LeakyReLU's
+/// slope): a few multiply-adds per node, where keeping them would double
+/// the memory the forward pass fills.
+struct GroupAttention {
+    alpha: Vec<V>,
+}
 
-/// The attention of one graph: `alpha[(v * n + u) * h + k]` and the raw
-/// scores `e` (for the LeakyReLU's slope in the backward).
-fn gat_alpha(z: &[f32], a_src: &[f32], a_dst: &[f32], n: usize, h: usize, f: usize) -> (Vec<f32>, Vec<f32>) {
-    let score = |a: &[f32], v: usize, k: usize| -> f32 {
-        (0..f).map(|j| a[k * f + j] * z[(v * h + k) * f + j]).sum()
-    };
-    let mut e = vec![0.0f32; n * n * h];
-    let mut alpha = vec![0.0f32; n * n * h];
-    for k in 0..h {
-        let src: Vec<f32> = (0..n).map(|v| score(a_src, v, k)).collect();
-        for u in 0..n {
-            let dst = score(a_dst, u, k);
-            let mut top = f32::MIN;
-            for v in 0..n {
-                let x = src[v] + dst;
-                e[(v * n + u) * h + k] = x;
-                top = top.max(if x > 0.0 { x } else { 0.2 * x });
+/// The sizes of one application.
+#[derive(Clone, Copy)]
+struct Dims {
+    n: usize,
+    h: usize,
+    f: usize,
+}
+
+impl Dims {
+    /// The features of node `v`, head `k`: a row of `z`.
+    #[inline(always)]
+    fn row(&self, v: usize, k: usize) -> std::ops::Range<usize> {
+        let at = (v * self.h + k) * self.f;
+        at..at + self.f
+    }
+    /// The edge `v -> u` of head `k`.
+    #[inline(always)]
+    fn edge(&self, v: usize, u: usize, k: usize) -> usize {
+        (v * self.n + u) * self.h + k
+    }
+}
+
+#[inline(always)]
+fn leaky(x: V) -> V {
+    x.simd_gt(V::ZERO).select(x, x * V::splat(0.2))
+}
+
+/// The LeakyReLU's slope at `x`.
+#[inline(always)]
+fn leaky_slope(x: V) -> V {
+    x.simd_gt(V::ZERO).select(V::ONE, V::splat(0.2))
+}
+
+/// `a . z_vk` for every node `v` and head `k` of a group.
+#[inline(always)]
+fn scores(a: &[f32], z: &[V], d: Dims) -> Vec<V> {
+    let mut s = vec![V::ZERO; d.n * d.h];
+    for v in 0..d.n {
+        for k in 0..d.h {
+            let mut acc = V::ZERO;
+            for (&a, &z) in a[k * d.f..(k + 1) * d.f].iter().zip(&z[d.row(v, k)]) {
+                acc += V::splat(a) * z;
             }
-            let mut total = 0.0;
-            for v in 0..n {
-                let x = e[(v * n + u) * h + k];
-                let w = ((if x > 0.0 { x } else { 0.2 * x }) - top).exp();
-                alpha[(v * n + u) * h + k] = w;
+            s[v * d.h + k] = acc;
+        }
+    }
+    s
+}
+
+/// The attention of a group: the softmax over the sources `v` of
+/// `LeakyReLU(s_src[v] + s_dst[u])`, for every node `u` and head `k`.
+#[inline(always)]
+fn group_attention(z: &[V], a_src: &[f32], a_dst: &[f32], d: Dims) -> GroupAttention {
+    let (s_src, s_dst) = (scores(a_src, z, d), scores(a_dst, z, d));
+    let mut e = vec![V::ZERO; d.n];
+    let mut alpha = vec![V::ZERO; d.n * d.n * d.h];
+    for u in 0..d.n {
+        for k in 0..d.h {
+            let mut top = V::splat(f32::MIN);
+            for (v, e) in e.iter_mut().enumerate() {
+                *e = leaky(s_src[v * d.h + k] + s_dst[u * d.h + k]);
+                top = top.max(*e);
+            }
+            let mut total = V::ZERO;
+            for (v, &e) in e.iter().enumerate() {
+                let w = (e - top).exp();
+                alpha[d.edge(v, u, k)] = w;
                 total += w;
             }
-            for v in 0..n {
-                alpha[(v * n + u) * h + k] /= total;
+            for v in 0..d.n {
+                alpha[d.edge(v, u, k)] /= total;
             }
         }
     }
-    (alpha, e)
+    GroupAttention { alpha }
+}
+
+impl GatAttention {
+    fn new(concat: bool) -> Self {
+        Self {
+            concat,
+            cache: Default::default(),
+        }
+    }
+
+    fn width(&self, d: Dims) -> usize {
+        if self.concat {
+            d.h * d.f
+        } else {
+            d.f
+        }
+    }
+
+    /// The merged output of one group (`[N, W]` per lane) and its attention.
+    #[inline(always)]
+    fn forward_group(&self, z: &[V], a_src: &[f32], a_dst: &[f32], d: Dims) -> (Vec<V>, GroupAttention) {
+        let att = group_attention(z, a_src, a_dst, d);
+        let mut mixed = vec![V::ZERO; d.n * d.h * d.f];
+        for v in 0..d.n {
+            for u in 0..d.n {
+                for k in 0..d.h {
+                    let w = att.alpha[d.edge(v, u, k)];
+                    for (m, &z) in mixed[d.row(u, k)].iter_mut().zip(&z[d.row(v, k)]) {
+                        *m += w * z;
+                    }
+                }
+            }
+        }
+        if self.concat {
+            return (mixed, att);
+        }
+        let heads = V::splat(d.h as f32);
+        let mut mean = vec![V::ZERO; d.n * d.f];
+        for u in 0..d.n {
+            for k in 0..d.h {
+                for (m, &x) in mean[u * d.f..(u + 1) * d.f].iter_mut().zip(&mixed[d.row(u, k)]) {
+                    *m += x;
+                }
+            }
+            for m in &mut mean[u * d.f..(u + 1) * d.f] {
+                *m /= heads;
+            }
+        }
+        (mean, att)
+    }
+
+    /// The gradients of one group: `dz` (returned) and, summed into
+    /// `da_src`, `da_dst`, the attention vectors', from `g`, the merged
+    /// output's.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn backward_group(
+        &self,
+        z: &[V],
+        att: &GroupAttention,
+        g: &[V],
+        a_src: &[f32],
+        a_dst: &[f32],
+        d: Dims,
+        da_src: &mut [V],
+        da_dst: &mut [V],
+    ) -> Vec<V> {
+        // The gradient of every head's mix: the merge's backward.
+        let g_mixed: Vec<V> = if self.concat {
+            g.to_vec()
+        } else {
+            let heads = V::splat(d.h as f32);
+            let mut full = vec![V::ZERO; d.n * d.h * d.f];
+            for u in 0..d.n {
+                for k in 0..d.h {
+                    for (x, &g) in full[d.row(u, k)].iter_mut().zip(&g[u * d.f..(u + 1) * d.f]) {
+                        *x = g / heads;
+                    }
+                }
+            }
+            full
+        };
+        // Through the weighted sum: to z directly and to alpha.
+        let mut dz = vec![V::ZERO; d.n * d.h * d.f];
+        let mut dalpha = vec![V::ZERO; d.n * d.n * d.h];
+        for v in 0..d.n {
+            for u in 0..d.n {
+                for k in 0..d.h {
+                    let i = d.edge(v, u, k);
+                    let (w, mut sum) = (att.alpha[i], V::ZERO);
+                    let rows = dz[d.row(v, k)].iter_mut().zip(&z[d.row(v, k)]);
+                    for ((dz, &z), &gu) in rows.zip(&g_mixed[d.row(u, k)]) {
+                        *dz += w * gu;
+                        sum += z * gu;
+                    }
+                    dalpha[i] = sum;
+                }
+            }
+        }
+        // Through the softmax over v and the LeakyReLU, to the two scores.
+        let (s_src, s_dst) = (scores(a_src, z, d), scores(a_dst, z, d));
+        let mut ds_src = vec![V::ZERO; d.n * d.h];
+        let mut ds_dst = vec![V::ZERO; d.n * d.h];
+        for u in 0..d.n {
+            for k in 0..d.h {
+                let mut dot = V::ZERO;
+                for v in 0..d.n {
+                    let i = d.edge(v, u, k);
+                    dot += att.alpha[i] * dalpha[i];
+                }
+                for v in 0..d.n {
+                    let i = d.edge(v, u, k);
+                    let slope = leaky_slope(s_src[v * d.h + k] + s_dst[u * d.h + k]);
+                    let de = att.alpha[i] * (dalpha[i] - dot) * slope;
+                    ds_src[v * d.h + k] += de;
+                    ds_dst[u * d.h + k] += de;
+                }
+            }
+        }
+        // Through the scores s = a . z.
+        for v in 0..d.n {
+            for k in 0..d.h {
+                let (s, t) = (ds_src[v * d.h + k], ds_dst[v * d.h + k]);
+                let head = k * d.f..(k + 1) * d.f;
+                let grads = da_src[head.clone()].iter_mut().zip(&mut da_dst[head.clone()]);
+                let vectors = a_src[head.clone()].iter().zip(&a_dst[head]);
+                let rows = dz[d.row(v, k)].iter_mut().zip(&z[d.row(v, k)]);
+                for (((dz, &z), (ds, dd)), (&a_s, &a_d)) in rows.zip(grads).zip(vectors) {
+                    *ds += s * z;
+                    *dd += t * z;
+                    *dz += V::splat(a_s) * s + V::splat(a_d) * t;
+                }
+            }
+        }
+        dz
+    }
+
+    /// [`GatAttention::forward_group`], compiled for AVX2 where the CPU has
+    /// it (the vectors' halves then merge into one register); the
+    /// arithmetic, and so every result, is the same on either path.
+    fn forward_group_fast(&self, z: &[V], a_src: &[f32], a_dst: &[f32], d: Dims) -> (Vec<V>, GroupAttention) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            return unsafe { self.forward_group_avx2(z, a_src, a_dst, d) };
+        }
+        self.forward_group(z, a_src, a_dst, d)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn forward_group_avx2(
+        &self,
+        z: &[V],
+        a_src: &[f32],
+        a_dst: &[f32],
+        d: Dims,
+    ) -> (Vec<V>, GroupAttention) {
+        self.forward_group(z, a_src, a_dst, d)
+    }
+
+    /// [`GatAttention::backward_group`], compiled for AVX2 where the CPU has it.
+    #[allow(clippy::too_many_arguments)]
+    fn backward_group_fast(
+        &self,
+        z: &[V],
+        att: &GroupAttention,
+        g: &[V],
+        a_src: &[f32],
+        a_dst: &[f32],
+        d: Dims,
+        da_src: &mut [V],
+        da_dst: &mut [V],
+    ) -> Vec<V> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2, checked just above.
+            return unsafe { self.backward_group_avx2(z, att, g, a_src, a_dst, d, da_src, da_dst) };
+        }
+        self.backward_group(z, att, g, a_src, a_dst, d, da_src, da_dst)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn backward_group_avx2(
+        &self,
+        z: &[V],
+        att: &GroupAttention,
+        g: &[V],
+        a_src: &[f32],
+        a_dst: &[f32],
+        d: Dims,
+        da_src: &mut [V],
+        da_dst: &mut [V],
+    ) -> Vec<V> {
+        self.backward_group(z, att, g, a_src, a_dst, d, da_src, da_dst)
+    }
+}
+
+/// Rows `first..first + LANES` of `src` as vectors (see [`load_group`]).
+fn load_vectors(src: &[f32], rows: usize, per: usize, first: usize, scratch: &mut Vec<L>, out: &mut Vec<V>) {
+    load_group(src, rows, per, first, scratch);
+    out.clear();
+    out.extend(scratch.iter().map(|&x| V::new(x)));
+}
+
+/// The inverse of [`load_vectors`] (see [`store_group`]).
+fn store_vectors(vals: &[V], rows: usize, first: usize, scratch: &mut Vec<L>, dst: &mut [f32]) {
+    scratch.clear();
+    scratch.extend(vals.iter().map(|x| x.to_array()));
+    store_group(scratch, rows, first, dst);
 }
 
 impl CustomOp3 for GatAttention {
@@ -201,29 +465,19 @@ impl CustomOp3 for GatAttention {
                 l3.dims()
             );
         }
-        let per = n * h * f;
-        let mut out = vec![0.0f32; b * per];
-        let mut cache = Vec::with_capacity(b);
-        for g in 0..b {
-            let zg = &z[g * per..(g + 1) * per];
-            let (alpha, e) = gat_alpha(zg, a_src, a_dst, n, h, f);
-            let o = &mut out[g * per..(g + 1) * per];
-            for v in 0..n {
-                for u in 0..n {
-                    for k in 0..h {
-                        let w = alpha[(v * n + u) * h + k];
-                        let zrow = &zg[(v * h + k) * f..(v * h + k + 1) * f];
-                        let orow = &mut o[(u * h + k) * f..(u * h + k + 1) * f];
-                        for (acc, &x) in orow.iter_mut().zip(zrow) {
-                            *acc += w * x;
-                        }
-                    }
-                }
-            }
-            cache.push((alpha, e));
+        let d = Dims { n, h, f };
+        let width = self.width(d);
+        let mut out = vec![0.0f32; b * n * width];
+        let mut cache = Vec::with_capacity(b.div_ceil(LANES));
+        let (mut scratch, mut zv) = (Vec::new(), Vec::new());
+        for first in (0..b).step_by(LANES) {
+            load_vectors(z, b, n * h * f, first, &mut scratch, &mut zv);
+            let (merged, att) = self.forward_group_fast(&zv, a_src, a_dst, d);
+            store_vectors(&merged, b, first, &mut scratch, &mut out);
+            cache.push(att);
         }
         *self.cache.lock().expect("the cache lock") = Some(cache);
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+        Ok((CpuStorage::F32(out), Shape::from((b, n, width))))
     }
 
     fn bwd(
@@ -235,84 +489,43 @@ impl CustomOp3 for GatAttention {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (b, n, h, f) = z.dims4()?;
+        let d = Dims { n, h, f };
         let zs = z.flatten_all()?.to_vec1::<f32>()?;
         let (asrc, adst) = (
             a_src.flatten_all()?.to_vec1::<f32>()?,
             a_dst.flatten_all()?.to_vec1::<f32>()?,
         );
         let gs = grad.flatten_all()?.to_vec1::<f32>()?;
-        let per = n * h * f;
-        let mut dz = vec![0.0f32; b * per];
-        let (mut da_src, mut da_dst) = (vec![0.0f32; h * f], vec![0.0f32; h * f]);
-        let mut dalpha = vec![0.0f32; n * n * h];
+        let mut dz = vec![0.0f32; zs.len()];
+        let (mut da_src, mut da_dst) = (vec![V::ZERO; h * f], vec![V::ZERO; h * f]);
         let cached = self
             .cache
             .lock()
             .expect("the cache lock")
             .take()
-            .filter(|c| c.len() == b);
-        for g in 0..b {
-            let zg = &zs[g * per..(g + 1) * per];
-            let gg = &gs[g * per..(g + 1) * per];
-            let dzg = &mut dz[g * per..(g + 1) * per];
+            .filter(|c| c.len() == b.div_ceil(LANES));
+        let (mut scratch, mut zv, mut gv) = (Vec::new(), Vec::new(), Vec::new());
+        for (group, first) in (0..b).step_by(LANES).enumerate() {
+            load_vectors(&zs, b, n * h * f, first, &mut scratch, &mut zv);
+            load_vectors(&gs, b, n * self.width(d), first, &mut scratch, &mut gv);
             let computed;
-            let (alpha, e) = match &cached {
-                Some(c) => (&c[g].0, &c[g].1),
+            let att = match &cached {
+                Some(c) => &c[group],
                 None => {
-                    computed = gat_alpha(zg, &asrc, &adst, n, h, f);
-                    (&computed.0, &computed.1)
+                    computed = group_attention(&zv, &asrc, &adst, d);
+                    &computed
                 }
             };
-            // Through the weighted sum: to z directly and to alpha.
-            for v in 0..n {
-                for u in 0..n {
-                    for k in 0..h {
-                        let i = (v * n + u) * h + k;
-                        let (zr, gr) = ((v * h + k) * f, (u * h + k) * f);
-                        let (zrow, grow) = (&zg[zr..zr + f], &gg[gr..gr + f]);
-                        let mut d = 0.0;
-                        for ((dz, &x), &gv) in dzg[zr..zr + f].iter_mut().zip(zrow).zip(grow) {
-                            *dz += alpha[i] * gv;
-                            d += x * gv;
-                        }
-                        dalpha[i] = d;
-                    }
-                }
-            }
-            // Through the softmax over v and the LeakyReLU, to the two scores.
-            let mut ds_src = vec![0.0f32; n * h];
-            let mut ds_dst = vec![0.0f32; n * h];
-            for u in 0..n {
-                for k in 0..h {
-                    let dot: f32 = (0..n)
-                        .map(|v| alpha[(v * n + u) * h + k] * dalpha[(v * n + u) * h + k])
-                        .sum();
-                    for v in 0..n {
-                        let i = (v * n + u) * h + k;
-                        let slope = if e[i] > 0.0 { 1.0 } else { 0.2 };
-                        let de = alpha[i] * (dalpha[i] - dot) * slope;
-                        ds_src[v * h + k] += de;
-                        ds_dst[u * h + k] += de;
-                    }
-                }
-            }
-            // Through the scores s = a . z.
-            for v in 0..n {
-                for k in 0..h {
-                    for j in 0..f {
-                        let zi = (v * h + k) * f + j;
-                        da_src[k * f + j] += ds_src[v * h + k] * zg[zi];
-                        da_dst[k * f + j] += ds_dst[v * h + k] * zg[zi];
-                        dzg[zi] += ds_src[v * h + k] * asrc[k * f + j] + ds_dst[v * h + k] * adst[k * f + j];
-                    }
-                }
-            }
+            let dzv = self.backward_group_fast(&zv, att, &gv, &asrc, &adst, d, &mut da_src, &mut da_dst);
+            store_vectors(&dzv, b, first, &mut scratch, &mut dz);
         }
+        // Lanes past the batch carry a zero gradient, hence zero sums.
+        let total = |v: &[V]| -> Vec<f32> { v.iter().map(|x| x.to_array().iter().sum()).collect() };
         let dev = z.device();
         Ok((
             Some(Tensor::from_vec(dz, (b, n, h, f), dev)?),
-            Some(Tensor::from_vec(da_src, (h, f), dev)?),
-            Some(Tensor::from_vec(da_dst, (h, f), dev)?),
+            Some(Tensor::from_vec(total(&da_src), (h, f), dev)?),
+            Some(Tensor::from_vec(total(&da_dst), (h, f), dev)?),
         ))
     }
 }
@@ -322,64 +535,142 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
+    fn values(len: usize, salt: usize) -> Vec<f32> {
+        (0..len)
+            .map(|i| ((i * 7919 + salt * 104729) % 1000) as f32 / 500.0 - 1.0)
+            .collect()
+    }
+
+    /// The layer's attention op by op in candle: scores, LeakyReLU, softmax
+    /// over the sources, weighted sum, merge.
+    fn op_by_op(z: &Tensor, a_src: &Tensor, a_dst: &Tensor, concat: bool) -> Tensor {
+        let (b, n, h, f) = z.dims4().unwrap();
+        let score = |a: &Tensor| {
+            z.broadcast_mul(&a.unsqueeze(0).unwrap().unsqueeze(0).unwrap())
+                .unwrap()
+                .sum(3)
+                .unwrap()
+        };
+        let (s_src, s_dst) = (score(a_src), score(a_dst));
+        // e[b, v, u, k] = s_src[b, v, k] + s_dst[b, u, k]
+        let e = s_src
+            .unsqueeze(2)
+            .unwrap()
+            .broadcast_add(&s_dst.unsqueeze(1).unwrap())
+            .unwrap();
+        let leaky = (e.relu().unwrap() - (e.neg().unwrap().relu().unwrap() * 0.2).unwrap()).unwrap();
+        let alpha = candle_nn::ops::softmax(&leaky, 1).unwrap();
+        // [B, K, U, V] x [B, K, V, J] -> [B, K, U, J]
+        let mixed = alpha
+            .permute((0, 3, 2, 1))
+            .unwrap()
+            .contiguous()
+            .unwrap()
+            .matmul(&z.permute((0, 2, 1, 3)).unwrap().contiguous().unwrap())
+            .unwrap()
+            .permute((0, 2, 1, 3))
+            .unwrap();
+        if concat {
+            mixed.contiguous().unwrap().reshape((b, n, h * f)).unwrap()
+        } else {
+            mixed.mean(2).unwrap()
+        }
+    }
+
+    /// Values and all three gradients equal the op-by-op network's, with
+    /// concatenated and averaged heads, for a batch that is not a whole
+    /// number of groups.
+    #[test]
+    fn the_fused_attention_is_the_op_by_op_one() {
+        let dev = Device::Cpu;
+        let (b, n, h, f) = (11, 9, 3, 10);
+        for concat in [true, false] {
+            let z = Var::from_vec(values(b * n * h * f, 1), (b, n, h, f), &dev).unwrap();
+            let s = Var::from_vec(values(h * f, 2), (h, f), &dev).unwrap();
+            let d = Var::from_vec(values(h * f, 3), (h, f), &dev).unwrap();
+            let width = if concat { h * f } else { f };
+            let weights = Tensor::from_vec(values(b * n * width, 4), (b, n, width), &dev).unwrap();
+            let fused = z
+                .as_tensor()
+                .apply_op3(s.as_tensor(), d.as_tensor(), GatAttention::new(concat))
+                .unwrap();
+            let reference = op_by_op(z.as_tensor(), s.as_tensor(), d.as_tensor(), concat);
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for (x, y) in flat(&fused).iter().zip(flat(&reference)) {
+                assert!((x - y).abs() < 1e-5, "concat {concat}: {x} against {y}");
+            }
+            let grads_of = |out: &Tensor| (out * &weights).unwrap().sum_all().unwrap().backward().unwrap();
+            let (gf, gr) = (grads_of(&fused), grads_of(&reference));
+            for var in [&z, &s, &d] {
+                let (x, y) = (flat(gf.get(var).unwrap()), flat(gr.get(var).unwrap()));
+                let scale = y.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                for (x, y) in x.iter().zip(&y) {
+                    assert!(
+                        (x - y).abs() <= 1e-5 * scale.max(1.0),
+                        "concat {concat}: {x} against {y}"
+                    );
+                }
+            }
+        }
+    }
+
     /// The fused attention's gradients against central differences.
     #[test]
     fn the_attention_gradient_checks() {
         let dev = Device::Cpu;
         let (b, n, h, f) = (2, 4, 3, 2);
-        let v = |i: usize, salt: usize| ((i * 7919 + salt * 104729) % 1000) as f32 / 500.0 - 1.0;
-        let z0: Vec<f32> = (0..b * n * h * f).map(|i| v(i, 1)).collect();
-        let s0: Vec<f32> = (0..h * f).map(|i| v(i, 2)).collect();
-        let d0: Vec<f32> = (0..h * f).map(|i| v(i, 3)).collect();
-        let weights: Vec<f32> = (0..b * n * h * f).map(|i| v(i, 4)).collect();
-        let wt = Tensor::from_vec(weights, (b, n, h, f), &dev).unwrap();
-        let loss = |z: &Tensor, s: &Tensor, d: &Tensor| -> Tensor {
-            (z.apply_op3(s, d, GatAttention::default()).unwrap() * &wt)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-        };
-        let (z, s, d) = (
-            Var::from_vec(z0.clone(), (b, n, h, f), &dev).unwrap(),
-            Var::from_vec(s0.clone(), (h, f), &dev).unwrap(),
-            Var::from_vec(d0.clone(), (h, f), &dev).unwrap(),
-        );
-        let grads = loss(z.as_tensor(), s.as_tensor(), d.as_tensor())
-            .backward()
-            .unwrap();
-        let eps = 1e-2f32;
-        for (which, x0, shape) in [
-            (0, &z0, vec![b, n, h, f]),
-            (1, &s0, vec![h, f]),
-            (2, &d0, vec![h, f]),
-        ] {
-            let var = [&z, &s, &d][which];
-            let analytic = grads
-                .get(var.as_tensor())
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
+        for concat in [true, false] {
+            let (z0, s0, d0) = (values(b * n * h * f, 1), values(h * f, 2), values(h * f, 3));
+            let width = if concat { h * f } else { f };
+            let wt = Tensor::from_vec(values(b * n * width, 4), (b, n, width), &dev).unwrap();
+            let loss = |z: &Tensor, s: &Tensor, d: &Tensor| -> Tensor {
+                (z.apply_op3(s, d, GatAttention::new(concat)).unwrap() * &wt)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+            };
+            let (z, s, d) = (
+                Var::from_vec(z0.clone(), (b, n, h, f), &dev).unwrap(),
+                Var::from_vec(s0.clone(), (h, f), &dev).unwrap(),
+                Var::from_vec(d0.clone(), (h, f), &dev).unwrap(),
+            );
+            let grads = loss(z.as_tensor(), s.as_tensor(), d.as_tensor())
+                .backward()
                 .unwrap();
-            for i in 0..x0.len() {
-                let at = |delta: f32| -> f32 {
-                    let mut x = x0.clone();
-                    x[i] += delta;
-                    let t = Tensor::from_vec(x, shape.as_slice(), &dev).unwrap();
-                    let mut args = [
-                        z.as_tensor().clone(),
-                        s.as_tensor().clone(),
-                        d.as_tensor().clone(),
-                    ];
-                    args[which] = t;
-                    loss(&args[0], &args[1], &args[2]).to_scalar::<f32>().unwrap()
-                };
-                let numeric = (at(eps) - at(-eps)) / (2.0 * eps);
-                assert!(
-                    (numeric - analytic[i]).abs() < 2e-2 * (1.0 + numeric.abs()),
-                    "input {which}, [{i}]: numeric {numeric}, analytic {}",
-                    analytic[i]
-                );
+            let eps = 1e-2f32;
+            for (which, x0, shape) in [
+                (0, &z0, vec![b, n, h, f]),
+                (1, &s0, vec![h, f]),
+                (2, &d0, vec![h, f]),
+            ] {
+                let var = [&z, &s, &d][which];
+                let analytic = grads
+                    .get(var.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap();
+                for i in 0..x0.len() {
+                    let at = |delta: f32| -> f32 {
+                        let mut x = x0.clone();
+                        x[i] += delta;
+                        let t = Tensor::from_vec(x, shape.as_slice(), &dev).unwrap();
+                        let mut args = [
+                            z.as_tensor().clone(),
+                            s.as_tensor().clone(),
+                            d.as_tensor().clone(),
+                        ];
+                        args[which] = t;
+                        loss(&args[0], &args[1], &args[2]).to_scalar::<f32>().unwrap()
+                    };
+                    let numeric = (at(eps) - at(-eps)) / (2.0 * eps);
+                    assert!(
+                        (numeric - analytic[i]).abs() < 2e-2 * (1.0 + numeric.abs()),
+                        "concat {concat}, input {which}, [{i}]: numeric {numeric}, analytic {}",
+                        analytic[i]
+                    );
+                }
             }
         }
     }

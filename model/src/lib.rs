@@ -21,6 +21,7 @@ pub mod fused;
 pub mod fused_mlp;
 pub mod gat;
 pub mod gcn;
+pub mod lanes;
 pub mod ops;
 pub mod params;
 pub mod seed;
