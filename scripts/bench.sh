@@ -11,8 +11,8 @@
 # chunk check (bench-transport; 2b a remote actor's chunk over Zenoh, TLS
 # and plain TCP, bench-zenoh),
 # 3 collection throughput against actors (bench-collect), 4 the learner
-# (bench-update on one thread and on every core, and the iteration split of
-# section 5's run), 5 end to end (scripts/launch.sh on configs/paper.toml:
+# (bench-update on one thread and on every core, every model's step, and the
+# iteration split of section 5's run), 5 end to end (scripts/launch.sh on configs/paper.toml:
 # the whole 300-iteration paper run, about ten minutes; one iteration with
 # --quick).
 set -euo pipefail
@@ -93,6 +93,14 @@ record update "learner bench-update --threads T --reps $update_inner --json (T =
 for ((r = 0; r < update_reps; r++)); do
   "$bin/learner" bench-update --threads 1 --reps "$update_inner" --json >> "$work/update.jsonl"
   "$bin/learner" bench-update --threads "$cores" --reps "$update_inner" --json >> "$work/update-threads.jsonl"
+done
+# Every model's step, the paper's baselines beside FAM-HGNN, runs interleaved.
+models="fam-hgnn hgnn rgcn fam-rgcn gcn fam-gcn gat mlp"
+record update_models "learner bench-update --model M --threads 1 --reps $update_inner --json (M = ${models// /, }; $update_reps interleaved runs)"
+for ((r = 0; r < update_reps; r++)); do
+  for m in $models; do
+    "$bin/learner" bench-update --model "$m" --threads 1 --reps "$update_inner" --json >> "$work/update-models.jsonl"
+  done
 done
 
 say "[5/5] end to end: scripts/launch.sh, configs/paper.toml, $e2e_iters iterations, $cores actors"

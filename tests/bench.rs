@@ -116,6 +116,10 @@ fn bench_sh_quick_writes_a_complete_report_with_its_plots() {
         "### 2b. A remote actor's chunk over Zenoh",
         "Zenoh, TLS with mutual authentication",
         "Zenoh, plain TCP",
+        "Each model's step on one thread",
+        "| FAM-HGNN | ",
+        "| GAT | ",
+        "| MLP | ",
     ] {
         assert!(md.contains(section), "no `{section}` in:\n{md}");
     }

@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 use learner::source::LocalSource;
 use learner::train::{train, RunOptions};
 use model::config::Config;
+use model::ModelKind;
 
 /// candle allocates a fresh buffer for every op; glibc's malloc returns and
 /// re-faults those pages constantly, mimalloc keeps them (measured in
@@ -140,6 +141,10 @@ enum Command {
         /// The gradient's threads (default: the config's `ppo.threads`).
         #[arg(long)]
         threads: Option<usize>,
+        /// The network (default: the config's `model.kind`), as in a config:
+        /// fam-hgnn, hgnn, rgcn, fam-rgcn, gcn, fam-gcn, gat or mlp.
+        #[arg(long)]
+        model: Option<String>,
         /// Graphs per minibatch.
         #[arg(long, default_value_t = 2048)]
         minibatch: usize,
@@ -469,6 +474,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::BenchUpdate {
             config,
             threads,
+            model,
             minibatch,
             reps,
             json,
@@ -478,6 +484,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 None => Config::default(),
             };
             config.ppo.threads = threads.unwrap_or(config.ppo.threads);
+            if let Some(name) = model {
+                config.model.kind = ModelKind::ALL
+                    .into_iter()
+                    .find(|k| k.name() == name)
+                    .with_context(|| {
+                        let names: Vec<_> = ModelKind::ALL.iter().map(|k| k.name()).collect();
+                        format!("--model {name}: not one of {}", names.join(", "))
+                    })?;
+            }
             anyhow::ensure!(
                 minibatch > 0 && reps > 0,
                 "--minibatch and --reps must be positive"

@@ -44,6 +44,8 @@ pub struct UpdateBench {
     pub minibatch: usize,
     /// Threads that computed the gradient (`ppo.threads`).
     pub threads: usize,
+    /// The network, by its config name (`model.kind`).
+    pub model: String,
 }
 
 /// `count` graphs of `config.world.obstacles` obstacles, from episodes under
@@ -140,5 +142,6 @@ pub fn bench_update(config: &Config, minibatch: usize, reps: usize) -> anyhow::R
         nodes: n,
         minibatch,
         threads,
+        model: config.model.kind.name().to_string(),
     })
 }

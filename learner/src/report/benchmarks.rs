@@ -280,6 +280,37 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
             one / many.max(1e-9)
         )?;
     }
+    // Every model's step, interleaved runs (`update-models.jsonl`).
+    if let Ok(runs) = read_jsonl(&dir.join("update-models.jsonl")) {
+        let mut steps: Vec<(String, Vec<f64>)> = Vec::new();
+        for r in &runs {
+            let model = r["model"].as_str().context("a model's step without its model")?;
+            let ms = num(r, "update_ms")?;
+            match steps.iter_mut().find(|(m, _)| m == model) {
+                Some((_, v)) => v.push(ms),
+                None => steps.push((model.to_string(), vec![ms])),
+            }
+        }
+        let reference = steps
+            .iter()
+            .find(|(m, _)| m == "fam-hgnn")
+            .map(|(_, v)| median(v));
+        writeln!(
+            md,
+            "Each model's step on one thread (`{}`):\n\n| model | minibatch step | against FAM-HGNN |\n|---|---:|---:|",
+            cmd("update_models")
+        )?;
+        for (model, v) in &steps {
+            let step = median(v);
+            let ratio = reference.map_or("-".to_string(), |r| format!("{:.2}x", step / r.max(1e-9)));
+            writeln!(
+                md,
+                "| {} | {step:.2} ms | {ratio} |",
+                super::results::paper_name(model)
+            )?;
+        }
+        writeln!(md)?;
+    }
     let e2e_dir = dir.join("e2e");
     let m = MetricsTable::read(&e2e_dir.join("metrics.csv"))?;
     let e2e: Value = read_json(&dir.join("e2e.json"))?;

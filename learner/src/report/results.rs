@@ -85,7 +85,7 @@ struct Experiment {
 }
 
 /// The paper's name of a model (`configs/paper.toml`'s `model.kind`).
-fn paper_name(model: &str) -> String {
+pub(crate) fn paper_name(model: &str) -> String {
     match model {
         "fam-hgnn" => "FAM-HGNN".into(),
         "hgnn" => "HGNN".into(),
