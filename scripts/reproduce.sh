@@ -61,6 +61,14 @@ if [ -z "${FAM_HGNN_BIN:-}" ]; then
 fi
 bin="${FAM_HGNN_BIN:-$root/target/release}"
 say() { echo "reproduce.sh: $*" >&2; }
+# The commit whose binaries train: a COMMIT file beside FAM_HGNN_BIN's
+# binaries, or this checkout when the script built them.
+if [ -n "${FAM_HGNN_BIN:-}" ]; then
+  trained_by="$(cat "$bin/COMMIT" 2>/dev/null || echo unknown)"
+else
+  trained_by="$(git -C "$root" rev-parse --short HEAD 2>/dev/null || echo unknown)"
+  [ -z "$(git -C "$root" status --porcelain --untracked-files=no 2>/dev/null)" ] || trained_by="$trained_by-dirty"
+fi
 
 # A run's config: configs/paper.toml with the lines of one experiment changed,
 # and one gradient thread (--jobs runs trainings side by side, a core each;
@@ -81,8 +89,8 @@ config() {
   if [ "$quick" = 1 ]; then
     sed -i -e "s|^n_steps = .*|n_steps = 1024|" "$path"
   fi
-  printf '{"name": "%s", "model": "%s", "seed": %s, "readout": "%s", "head_sizes": %s, "mixed_obstacles": %s, "budget": %s, "episodes": %s, "quick": %s}\n' \
-    "$name" "$model" "$seed" "$readout" "$heads" "$mixed" "$budget" "$episodes" "$quick" > "$runs/$name.json"
+  printf '{"name": "%s", "model": "%s", "seed": %s, "readout": "%s", "head_sizes": %s, "mixed_obstacles": %s, "budget": %s, "episodes": %s, "quick": %s, "trained_by": "%s"}\n' \
+    "$name" "$model" "$seed" "$readout" "$heads" "$mixed" "$budget" "$episodes" "$quick" "$trained_by" > "$runs/$name.json"
   echo "$name"
 }
 

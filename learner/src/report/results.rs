@@ -40,6 +40,10 @@ struct Info {
     budget: usize,
     episodes: usize,
     quick: u8,
+    /// The commit whose binaries trained the run (`reproduce.sh` records it;
+    /// absent in runs from before it did).
+    #[serde(default)]
+    trained_by: Option<String>,
 }
 
 /// One row of an evaluation: what the report reads of it.
@@ -549,9 +553,9 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
     )?;
     writeln!(
         md,
-        "| model | seed | deterministic | sampled | training success (last 100 episodes) | wall time |"
+        "| model | seed | deterministic | sampled | training success (last 100 episodes) | wall time | trained by |"
     )?;
-    writeln!(md, "|---|---:|---:|---:|---:|---:|")?;
+    writeln!(md, "|---|---:|---:|---:|---:|---:|---|")?;
     let with_wilson = |e: Option<&Evaluated>| {
         e.map_or("n/a".into(), |e| {
             if e.success_ci[0].is_nan() {
@@ -570,13 +574,14 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         for e in &groups[*m] {
             writeln!(
                 md,
-                "| {} | {} | {} | {} | {:.0}% | {:.0} s |",
+                "| {} | {} | {} | {} | {:.0}% | {:.0} s | {} |",
                 paper_name(m),
                 e.info.seed,
                 with_wilson(e.deterministic.get(&7)),
                 with_wilson(e.sampled.as_ref().and_then(|t| t.get(&7))),
                 100.0 * e.last("success_rate"),
-                e.last("wall_s")
+                e.last("wall_s"),
+                e.info.trained_by.as_deref().unwrap_or("-")
             )?;
         }
     }
@@ -1045,10 +1050,14 @@ mod tests {
         let name = format!("{model}-s{seed}");
         let run = dir.join(&name);
         std::fs::create_dir_all(&run).unwrap();
-        let info = serde_json::json!({
+        let mut info = serde_json::json!({
             "name": name, "model": model, "seed": seed, "readout": "eq19", "head_sizes": [64],
             "mixed_obstacles": [], "budget": 300, "episodes": 500, "quick": 0
         });
+        // The MLP run stands for one from before reproduce.sh recorded its commit.
+        if model != "mlp" {
+            info["trained_by"] = format!("c0ffee{seed}").into();
+        }
         std::fs::write(run.join("info.json"), info.to_string()).unwrap();
         std::fs::write(
             run.join("metrics.csv"),
@@ -1119,6 +1128,7 @@ mod tests {
             "| FAM-HGNN | 3 | 95.0% [91.0, 99.0] |",
             "FAM-HGNN against APF at 7 obstacles: FAM-HGNN is ahead of APF, as the paper finds",
             "| APF (no learning) | - |",
+            "| 20 s | c0ffee3 |",
         ] {
             assert!(md.contains(needle), "no `{needle}` in:\n{md}");
         }
