@@ -3,6 +3,7 @@
 //! ([`plot`]) and a run's page ([`run_page`]).
 
 pub mod benchmarks;
+pub mod evaluation;
 pub mod plot;
 pub mod results;
 pub mod run_page;

@@ -22,8 +22,8 @@ use std::path::Path;
 use anyhow::Context;
 use plotters::prelude::*;
 use serde::Deserialize;
-use serde_json::Value;
 
+use crate::report::evaluation::read_rows;
 use crate::report::plot::PALETTE;
 use crate::stats::{iqm, mean, mean_ci, probability_of_improvement_ci};
 use crate::train::metrics::MetricsTable;
@@ -225,46 +225,25 @@ impl Experiment {
             i.model.clone()
         }
     }
-
-    fn last(&self, column: &str) -> f64 {
-        self.metrics
-            .column(column)
-            .ok()
-            .and_then(|c| c.last().copied())
-            .unwrap_or(f64::NAN)
-    }
 }
 
 /// The episodes per count of an evaluation (its first row's).
 fn episodes_evaluated(path: &Path) -> Option<usize> {
-    let v: Value = serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()?;
-    Some(v["rows"][0]["episodes"].as_u64()? as usize)
+    Some(read_rows(path).ok()?.first()?.episodes as usize)
 }
 
 fn read_transfer(path: &Path) -> anyhow::Result<Transfer> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let v: Value =
-        serde_json::from_str(&text).with_context(|| format!("{} is no valid JSON", path.display()))?;
-    let rows = v["rows"]
-        .as_array()
-        .with_context(|| format!("{} has no rows", path.display()))?;
-    rows.iter()
+    Ok(read_rows(path)?
+        .into_iter()
         .map(|r| {
-            let num = |k: &str| {
-                r[k].as_f64()
-                    .with_context(|| format!("no {k} in {}", path.display()))
+            let evaluated = Evaluated {
+                success: r.success,
+                success_ci: r.success_ci,
+                mean_return: r.mean_return,
             };
-            let ci = |i: usize| r["success_ci"][i].as_f64().unwrap_or(f64::NAN);
-            Ok((
-                num("obstacles")? as u64,
-                Evaluated {
-                    success: num("success_rate")?,
-                    success_ci: [ci(0), ci(1)],
-                    mean_return: num("mean_return")?,
-                },
-            ))
+            (r.obstacles, evaluated)
         })
-        .collect()
+        .collect())
 }
 
 /// Writes `out` and its plots (into `plots`) from the experiments in `dir`.
@@ -333,7 +312,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
     // says so in its evaluation, not in info.json).
     let episodes = experiments[0].episodes.unwrap_or(first.episodes);
     let budget = first.budget;
-    let transitions = experiments[0].last("transitions");
+    let transitions = experiments[0].metrics.last("transitions");
     let seeds_of = |g: &str| groups.get(g).map_or(0, Vec::len);
 
     let mut md = String::new();
@@ -579,8 +558,8 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
                 e.info.seed,
                 with_wilson(e.deterministic.get(&7)),
                 with_wilson(e.sampled.as_ref().and_then(|t| t.get(&7))),
-                100.0 * e.last("success_rate"),
-                e.last("wall_s"),
+                100.0 * e.metrics.last("success_rate"),
+                e.metrics.last("wall_s"),
                 e.info.trained_by.as_deref().unwrap_or("-")
             )?;
         }
@@ -619,9 +598,18 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
             "| {} | {} | {:.1} | {:.0}% | {:.0} s |",
             paper_name(m),
             g.len(),
-            mean(&g.iter().map(|e| e.last("mean_return")).collect::<Vec<_>>()),
-            100.0 * mean(&g.iter().map(|e| e.last("success_rate")).collect::<Vec<_>>()),
-            mean(&g.iter().map(|e| e.last("wall_s")).collect::<Vec<_>>()),
+            mean(
+                &g.iter()
+                    .map(|e| e.metrics.last("mean_return"))
+                    .collect::<Vec<_>>()
+            ),
+            100.0
+                * mean(
+                    &g.iter()
+                        .map(|e| e.metrics.last("success_rate"))
+                        .collect::<Vec<_>>()
+                ),
+            mean(&g.iter().map(|e| e.metrics.last("wall_s")).collect::<Vec<_>>()),
         )?;
     }
     writeln!(md)?;
@@ -653,7 +641,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
                 mean(
                     &groups[g]
                         .iter()
-                        .map(|e| e.last("mean_return"))
+                        .map(|e| e.metrics.last("mean_return"))
                         .collect::<Vec<_>>(),
                 )
             };
@@ -745,7 +733,12 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
                 md,
                 "| {label} | {} | {:.1} | {} | {} |",
                 runs.len(),
-                mean(&runs.iter().map(|e| e.last("mean_return")).collect::<Vec<_>>()),
+                mean(
+                    &runs
+                        .iter()
+                        .map(|e| e.metrics.last("mean_return"))
+                        .collect::<Vec<_>>()
+                ),
                 at(Mode::Deterministic),
                 at(Mode::Sampled),
             )?;
@@ -915,7 +908,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
          its waits between them left out). Runs that went in parallel, one per core, include the contention of their neighbours. All \
          {} runs together trained for {:.1} hours.\n",
         experiments.len(),
-        experiments.iter().map(|e| e.last("wall_s")).filter(|w| w.is_finite()).sum::<f64>() / 3600.0
+        experiments.iter().map(|e| e.metrics.last("wall_s")).filter(|w| w.is_finite()).sum::<f64>() / 3600.0
     )?;
     writeln!(md, "| run | iterations | transitions | wall time |")?;
     writeln!(md, "|---|---:|---:|---:|")?;
@@ -924,9 +917,9 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
             md,
             "| {} | {:.0} | {} | {:.0} s |",
             e.info.name,
-            e.last("iteration"),
-            crate::report::benchmarks::thousands(e.last("transitions")),
-            e.last("wall_s")
+            e.metrics.last("iteration"),
+            crate::report::benchmarks::thousands(e.metrics.last("transitions")),
+            e.metrics.last("wall_s")
         )?;
     }
     std::fs::write(out, md).with_context(|| format!("cannot write {}", out.display()))?;
@@ -1064,7 +1057,7 @@ mod tests {
             "iteration,transitions,mean_return,success_rate,wall_s\n1,81920,1.0,0.1,10\n2,163840,2.0,0.5,20\n",
         )
         .unwrap();
-        let rows: Vec<Value> = counts
+        let rows: Vec<serde_json::Value> = counts
             .iter()
             .zip(at)
             .map(|(&n, &s)| {

@@ -15,8 +15,8 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::Context;
-use serde_json::Value;
 
+use crate::report::evaluation::read_rows;
 use crate::report::results::curves_png;
 use crate::stats::{iqm, mean, mean_ci, median, stratified_bootstrap_ci, BOOTSTRAP_RESAMPLES};
 use crate::train::metrics::MetricsTable;
@@ -49,27 +49,13 @@ fn read_evaluations(dir: &Path) -> anyhow::Result<BTreeMap<String, BTreeMap<u64,
             continue;
         };
         let mode = rest.split('-').next().unwrap_or(rest).to_string();
-        let v: Value = serde_json::from_str(&std::fs::read_to_string(&path)?)
-            .with_context(|| format!("{} is no evaluation", path.display()))?;
-        let rows = v["rows"]
-            .as_array()
-            .with_context(|| format!("{} has no rows", path.display()))?;
-        for r in rows {
-            let num = |k: &str| {
-                r[k].as_f64()
-                    .with_context(|| format!("no {k} in {}", path.display()))
-            };
+        for r in read_rows(&path)? {
             let row = Row {
-                success: num("success_rate")?,
-                ci: [
-                    r["success_ci"][0].as_f64().unwrap_or(f64::NAN),
-                    r["success_ci"][1].as_f64().unwrap_or(f64::NAN),
-                ],
-                episodes: num("episodes")? as u64,
+                success: r.success,
+                ci: r.success_ci,
+                episodes: r.episodes,
             };
-            eval.entry(mode.clone())
-                .or_default()
-                .insert(num("obstacles")? as u64, row);
+            eval.entry(mode.clone()).or_default().insert(r.obstacles, row);
         }
     }
     Ok(eval)
@@ -100,13 +86,6 @@ fn read_config(dir: &Path) -> anyhow::Result<(Vec<Seed>, Vec<String>)> {
     seeds.sort_by_key(|s| s.seed);
     pending.sort();
     Ok((seeds, pending))
-}
-
-fn last(m: &MetricsTable, column: &str) -> f64 {
-    m.column(column)
-        .ok()
-        .and_then(|c| c.last().copied())
-        .unwrap_or(f64::NAN)
 }
 
 fn percent(x: f64) -> String {
@@ -169,15 +148,15 @@ pub fn write_seed_report(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result
             writeln!(md, "No seed evaluated yet ({}).\n", pending.join(", "))?;
             continue;
         }
-        let walls: Vec<f64> = seeds.iter().map(|s| last(&s.metrics, "wall_s")).collect();
+        let walls: Vec<f64> = seeds.iter().map(|s| s.metrics.last("wall_s")).collect();
         writeln!(
             md,
             "{} seeds ({}), {:.0} iterations ({} transitions) each; training wall time per seed: median {:.0} s, \
              {:.0}-{:.0} s.\n",
             seeds.len(),
             seeds.iter().map(|s| s.seed.to_string()).collect::<Vec<_>>().join(", "),
-            last(&seeds[0].metrics, "iteration"),
-            crate::report::benchmarks::thousands(last(&seeds[0].metrics, "transitions")),
+            seeds[0].metrics.last("iteration"),
+            crate::report::benchmarks::thousands(seeds[0].metrics.last("transitions")),
             median(&walls),
             walls.iter().copied().fold(f64::INFINITY, f64::min),
             walls.iter().copied().fold(f64::NEG_INFINITY, f64::max),
@@ -227,12 +206,7 @@ pub fn write_seed_report(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result
             writeln!(md)?;
             writeln!(md, "|---:|---:|{}", "---:|".repeat(counts.len()))?;
             for s in seeds {
-                write!(
-                    md,
-                    "| {} | {} |",
-                    s.seed,
-                    percent(last(&s.metrics, "success_rate"))
-                )?;
+                write!(md, "| {} | {} |", s.seed, percent(s.metrics.last("success_rate")))?;
                 for n in &counts {
                     let cell = s.eval.get(mode).and_then(|e| e.get(n)).map_or("n/a".into(), |r| {
                         format!(
@@ -320,10 +294,10 @@ mod tests {
             "iteration,transitions,mean_return,success_rate,wall_s\n1,81920,1.0,0.5,100\n2,163840,2.0,0.9,200\n",
         )
         .unwrap();
-        let rows: Vec<Value> = success
+        let rows: Vec<serde_json::Value> = success
             .iter()
             .map(|&(n, s, e)| {
-                serde_json::json!({"obstacles": n, "success_rate": s, "episodes": e, "success_ci": [s - 0.01, s + 0.01]})
+                serde_json::json!({"obstacles": n, "success_rate": s, "episodes": e, "mean_return": 1.0, "success_ci": [s - 0.01, s + 0.01]})
             })
             .collect();
         let v = serde_json::json!({"mode": mode, "rows": rows});

@@ -271,6 +271,15 @@ impl MetricsTable {
             .map(|r| r.get(k).copied().unwrap_or(f64::NAN))
             .collect())
     }
+
+    /// The last row's value of a column: NaN without that column or any row
+    /// (a report shows it as missing rather than failing).
+    pub fn last(&self, name: &str) -> f64 {
+        self.column(name)
+            .ok()
+            .and_then(|c| c.last().copied())
+            .unwrap_or(f64::NAN)
+    }
 }
 
 #[cfg(test)]
