@@ -514,8 +514,15 @@ struct ZenohLink<'a> {
 }
 
 impl ZenohLink<'_> {
-    /// Waits until this session knows the learner's chunk subscriber, at most
-    /// the learner timeout. After a lost link the learner can see this
+    /// The learner answered on this session.
+    fn heard_from_learner(&mut self) {
+        self.learner_seen = Instant::now();
+        self.heard_here = self.learner_seen;
+    }
+
+    /// Waits until this session knows the learner's chunk subscriber: at most
+    /// [`SESSION_RENEWAL`] on this session ([`DeafSession`] then), and not past
+    /// the learner timeout since the learner was last heard. After a lost link the learner can see this
     /// actor's token again before this side has the subscriber back, and a
     /// put without a matching subscriber is dropped: the learner would then
     /// wait for chunks that never come while this actor waits for weights.
@@ -569,16 +576,12 @@ impl ActorLink for ZenohLink<'_> {
                 last_query = Some(Instant::now());
                 match query_weights(self.session, self.run) {
                     WeightsAnswer::Weights(w) => newest = Some(w),
-                    WeightsAnswer::NoneYet => {
-                        self.learner_seen = Instant::now();
-                        self.heard_here = Instant::now();
-                    }
+                    WeightsAnswer::NoneYet => self.heard_from_learner(),
                     WeightsAnswer::Silent => {}
                 }
             }
             if let Some(w) = newest {
-                self.learner_seen = Instant::now();
-                self.heard_here = Instant::now();
+                self.heard_from_learner();
                 if w.version == shm_types::FINISHED_VERSION {
                     crate::say!("remote actor {}: the learner finished the run", self.actor_id);
                     return Ok(WeightsEvent::Finished);
