@@ -16,7 +16,7 @@ use wide::f32x8 as V;
 
 use crate::batch::GraphBatch;
 use crate::config::{Activation, ModelConfig};
-use crate::lanes::{load_group, store_group, L, LANES};
+use crate::lanes::{load_vectors, store_vectors, LANES};
 use crate::ops;
 use crate::params::{xavier_uniform, ParamSet};
 
@@ -421,20 +421,6 @@ impl GatAttention {
     ) -> Vec<V> {
         self.backward_group(z, att, g, a_src, a_dst, d, da_src, da_dst)
     }
-}
-
-/// Rows `first..first + LANES` of `src` as vectors (see [`load_group`]).
-fn load_vectors(src: &[f32], rows: usize, per: usize, first: usize, scratch: &mut Vec<L>, out: &mut Vec<V>) {
-    load_group(src, rows, per, first, scratch);
-    out.clear();
-    out.extend(scratch.iter().map(|&x| V::new(x)));
-}
-
-/// The inverse of [`load_vectors`] (see [`store_group`]).
-fn store_vectors(vals: &[V], rows: usize, first: usize, scratch: &mut Vec<L>, dst: &mut [f32]) {
-    scratch.clear();
-    scratch.extend(vals.iter().map(|x| x.to_array()));
-    store_group(scratch, rows, first, dst);
 }
 
 impl CustomOp3 for GatAttention {

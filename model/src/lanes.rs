@@ -1,6 +1,8 @@
 //! Eight graphs side by side: the lane type of the fused ops, whose every
 //! multiply-add is then one vector operation over a group of the batch.
 
+use wide::f32x8;
+
 /// Graphs per group.
 pub const LANES: usize = 8;
 /// One value of each graph of a group.
@@ -52,6 +54,28 @@ pub fn store_group(vals: &[L], rows: usize, first: usize, dst: &mut [f32]) {
             *d = v[l];
         }
     }
+}
+
+/// Rows `first..first + LANES` of `src` as `wide` vectors (see
+/// [`load_group`]), through `scratch`.
+pub fn load_vectors(
+    src: &[f32],
+    rows: usize,
+    per: usize,
+    first: usize,
+    scratch: &mut Vec<L>,
+    out: &mut Vec<f32x8>,
+) {
+    load_group(src, rows, per, first, scratch);
+    out.clear();
+    out.extend(scratch.iter().map(|&x| f32x8::new(x)));
+}
+
+/// The inverse of [`load_vectors`] (see [`store_group`]).
+pub fn store_vectors(vals: &[f32x8], rows: usize, first: usize, scratch: &mut Vec<L>, dst: &mut [f32]) {
+    scratch.clear();
+    scratch.extend(vals.iter().map(|x| x.to_array()));
+    store_group(scratch, rows, first, dst);
 }
 
 #[cfg(test)]
