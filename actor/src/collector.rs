@@ -215,14 +215,15 @@ impl Collector {
     pub fn step(&mut self, policy: &ActorCritic, sink: &mut dyn TransitionSink) -> anyhow::Result<()> {
         let log_std = policy.log_std_values()?;
         let log_std = [log_std[0], log_std[1]];
+        let squash = policy.config().squash;
         let (means, values) = self.act_all(policy)?;
         for (e, env) in self.envs.iter_mut().enumerate() {
             let noise = env.noise.next(self.noise_repeat, &mut self.rng);
-            let (action, log_prob) = gaussian_sample(means[e], log_std, noise);
+            let (action, log_prob) = gaussian_sample(means[e], log_std, noise, squash);
             let before = env.obs.clone();
             let step = env
                 .world
-                .step(action)
+                .step(squash.apply(action))
                 .with_context(|| format!("environment {}", env.global_index))?;
             env.obs.observe(&env.world, &self.fam);
             let truncation_value = if step.truncated {

@@ -7,7 +7,7 @@ use rand_pcg::Pcg64Mcg;
 use shm_types::ACTION_DIM;
 
 use crate::batch::GraphBatch;
-use crate::config::ModelConfig;
+use crate::config::{ActionSquash, ModelConfig};
 use crate::encoder::Encoder;
 use crate::fam_hgnn::Dense;
 use crate::fused_mlp::FusedMlp;
@@ -117,12 +117,25 @@ impl ActorCritic {
         Ok(PolicyOutput { mean, value })
     }
 
-    /// Log-density of `actions` `[B, ACTION_DIM]` under `N(mean, exp(log_std))`, `[B]`.
+    /// Log-density, `[B]`, of the commands of the samples `actions`
+    /// `[B, ACTION_DIM]` of `N(mean, exp(log_std))`: the Gaussian's, less the
+    /// squash's log-det-Jacobian (a constant of the samples, so PPO's ratio
+    /// is the Gaussian's either way).
     pub fn log_prob(&self, mean: &Tensor, actions: &Tensor) -> Result<Tensor> {
         let inv_std = self.log_std.neg()?.exp()?;
         let z = (actions - mean)?.broadcast_mul(&inv_std)?;
         let per_dim = ((z.sqr()? * -0.5)?.broadcast_sub(&self.log_std)? - HALF_LN_TWO_PI as f64)?;
-        per_dim.sum(D::Minus1)
+        let gaussian = per_dim.sum(D::Minus1)?;
+        if self.config.squash == ActionSquash::Clip {
+            return Ok(gaussian);
+        }
+        let log_det: Vec<f32> = actions
+            .to_vec2::<f32>()?
+            .into_iter()
+            .map(|u| self.config.squash.log_det([u[0], u[1]]))
+            .collect();
+        let log_det = Tensor::from_vec(log_det, gaussian.dims1()?, gaussian.device())?;
+        gaussian - log_det
     }
 
     /// The log standard deviation as numbers.
@@ -190,13 +203,15 @@ impl Head {
     }
 }
 
-/// A Gaussian sample `mean + exp(log_std) * noise` (with `noise` standard
-/// normal) and its log-density, as the rollout stores them: the action is
-/// unclipped, the environment clips it.
+/// A Gaussian sample `u = mean + exp(log_std) * noise` (with `noise`
+/// standard normal) and the log-density of its command `squash.apply(u)`, as
+/// the rollout stores them: `u` itself, which the collector squashes on its
+/// way to the world (the world clips it).
 pub fn gaussian_sample(
     mean: [f32; ACTION_DIM],
     log_std: [f32; ACTION_DIM],
     noise: [f32; ACTION_DIM],
+    squash: ActionSquash,
 ) -> ([f32; ACTION_DIM], f32) {
     let mut action = [0.0; ACTION_DIM];
     let mut log_prob = 0.0;
@@ -204,11 +219,13 @@ pub fn gaussian_sample(
         action[k] = mean[k] + log_std[k].exp() * noise[k];
         log_prob += -0.5 * noise[k] * noise[k] - log_std[k] - HALF_LN_TWO_PI;
     }
-    (action, log_prob)
+    (action, log_prob - squash.log_det(action))
 }
 
 impl ActorCritic {
-    /// The Gaussian policy's entropy, `sum(log_std + (1 + ln 2 pi) / 2)`, a scalar tensor.
+    /// The Gaussian's entropy, `sum(log_std + (1 + ln 2 pi) / 2)`, a scalar
+    /// tensor (with `tanh` that of the samples before the squash, which has
+    /// no closed form after it; the paper's recipe gives it no weight).
     pub fn entropy(&self) -> Result<Tensor> {
         (self.log_std.clone() + (0.5 + HALF_LN_TWO_PI) as f64)?.sum_all()
     }

@@ -31,7 +31,7 @@ mod tests;
 
 pub use actor_critic::{gaussian_sample, ActorCritic, PolicyOutput};
 pub use batch::GraphBatch;
-pub use config::{Activation, ModelConfig, ModelKind, Readout};
+pub use config::{ActionSquash, Activation, ModelConfig, ModelKind, Readout};
 
 /// Sets the thread counts candle needs on this kind of machine, unless the
 /// user set them: unset, candle re-reads `/proc/cpuinfo` on every matmul, and

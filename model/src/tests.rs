@@ -4,7 +4,7 @@
 use candle_core::Tensor;
 
 use crate::params::ParamSet;
-use crate::{ActorCritic, GraphBatch, ModelConfig, ModelKind};
+use crate::{ActionSquash, ActorCritic, GraphBatch, ModelConfig, ModelKind};
 
 fn node_type(i: usize) -> usize {
     i.min(2)
@@ -336,6 +336,70 @@ fn the_heads_and_the_log_prob() {
     let lp = model.log_prob(&mean, &act).unwrap().to_vec1::<f32>().unwrap()[0];
     let expected = -0.5 * (1.0 + 4.0) - 2.0 * 0.918_938_5;
     assert!((lp - expected).abs() < 1e-5, "{lp} vs {expected}");
+}
+
+/// The tanh-squashed policy's log-density, by hand: the Gaussian's at `u`
+/// less `sum ln(1 - tanh(u)^2)`, the same in the learner's tensor form and in
+/// the actor's `gaussian_sample`, and finite far into tanh's tails.
+#[test]
+fn the_tanh_squashed_log_prob_is_the_gaussian_s_less_the_log_det() {
+    let model = ActorCritic::new(&ModelConfig {
+        squash: ActionSquash::Tanh,
+        ..ModelConfig::default()
+    })
+    .unwrap();
+    let (mean, u) = ([0.0f32, 1.0], [1.0f32, -1.0]);
+    let by_hand: f64 = (0..2)
+        .map(|k| {
+            let (m, x) = (mean[k] as f64, u[k] as f64);
+            -0.5 * (x - m).powi(2) - 0.5 * (2.0 * std::f64::consts::PI).ln() - (1.0 - x.tanh().powi(2)).ln()
+        })
+        .sum();
+    let dev = candle_core::Device::Cpu;
+    let lp = model
+        .log_prob(
+            &Tensor::new(&[mean], &dev).unwrap(),
+            &Tensor::new(&[u], &dev).unwrap(),
+        )
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()[0];
+    assert!((lp as f64 - by_hand).abs() < 1e-5, "{lp} against {by_hand}");
+    let noise = [u[0] - mean[0], u[1] - mean[1]];
+    let (sample, sampled_lp) = crate::gaussian_sample(mean, [0.0; 2], noise, ActionSquash::Tanh);
+    assert_eq!(sample, u);
+    assert!((sampled_lp - lp).abs() < 1e-5, "{sampled_lp} against {lp}");
+    assert_eq!(ActionSquash::Tanh.apply(u), [1.0f32.tanh(), (-1.0f32).tanh()]);
+    // ln(1 - tanh(u)^2) -> 2 ln 2 - 2|u| in the tails; 1 - tanh^2 is 0 in f32 there.
+    let tail = ActionSquash::Tanh.log_det([30.0, -30.0]);
+    assert!(
+        (tail - 2.0 * (2.0 * std::f32::consts::LN_2 - 60.0)).abs() < 1e-3,
+        "{tail}"
+    );
+    assert_eq!(ActionSquash::Clip.log_det([30.0, -30.0]), 0.0);
+}
+
+/// The squashed density is a density of the command: over `(-1, 1)^2` it
+/// integrates to 1 (the midpoint rule, for a mean and spread of its own).
+#[test]
+fn the_tanh_squashed_density_integrates_to_one_over_the_commands() {
+    let (mean, log_std) = ([0.3f32, -0.8], [-0.4f32, 0.2]);
+    let cells = 800;
+    let h = 2.0 / cells as f64;
+    let mut total = 0.0f64;
+    for i in 0..cells {
+        for j in 0..cells {
+            let a = [-1.0 + (i as f64 + 0.5) * h, -1.0 + (j as f64 + 0.5) * h];
+            let u = [a[0].atanh() as f32, a[1].atanh() as f32];
+            let noise = [
+                (u[0] - mean[0]) / log_std[0].exp(),
+                (u[1] - mean[1]) / log_std[1].exp(),
+            ];
+            let (_, lp) = crate::gaussian_sample(mean, log_std, noise, ActionSquash::Tanh);
+            total += (lp as f64).exp() * h * h;
+        }
+    }
+    assert!((total - 1.0).abs() < 2e-3, "{total}");
 }
 
 #[test]

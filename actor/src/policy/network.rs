@@ -101,7 +101,7 @@ impl Policy for NetworkPolicy {
         let batch = GraphBatch::from_slices(&self.nodes, &self.attention, n)?;
         let (means, _) = self.model.act(&batch)?;
         let mean = means[0];
-        Ok(match self.mode {
+        let sample = match self.mode {
             ActionMode::Mean => mean,
             ActionMode::Sample => {
                 let log_std = self.model.log_std_values()?;
@@ -112,7 +112,8 @@ impl Policy for NetworkPolicy {
                 }
                 a
             }
-        })
+        };
+        Ok(self.model.config().squash.apply(sample))
     }
 
     fn begin_episode(&mut self, seed: u64) {

@@ -23,7 +23,7 @@ mod world;
 pub use apf::ApfConfig;
 pub use checks::check_obstacle_count;
 pub use fam::FamConfig;
-pub use model::{Activation, ModelConfig, ModelKind, Readout};
+pub use model::{ActionSquash, Activation, ModelConfig, ModelKind, Readout};
 pub use ppo::PpoConfig;
 pub use reward::RewardConfig;
 pub use run::RunConfig;

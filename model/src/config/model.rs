@@ -96,6 +96,48 @@ pub enum Activation {
     Tanh,
 }
 
+/// How a sample `u` of the policy's Gaussian becomes the wheel command in
+/// `[-1, 1]` (SPEC section 7 clips; a bounded distribution is a candidate of
+/// the reliable recipe, Andrychowicz et al. 2021).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionSquash {
+    /// The world clips `u`; the policy's density is the Gaussian's (as
+    /// Stable-Baselines3's).
+    Clip,
+    /// `tanh(u)`, its log-det-Jacobian part of the density.
+    Tanh,
+}
+
+impl ActionSquash {
+    /// The command the world receives for the sample `u` (the world still
+    /// clips it, which leaves `tanh`'s untouched).
+    pub fn apply(self, u: [f32; shm_types::ACTION_DIM]) -> [f32; shm_types::ACTION_DIM] {
+        match self {
+            ActionSquash::Clip => u,
+            ActionSquash::Tanh => u.map(f32::tanh),
+        }
+    }
+
+    /// `ln |det d apply(u) / du|`, which the density of the command
+    /// subtracts: none for the clip, `sum ln(1 - tanh(u)^2)` for tanh,
+    /// computed as `2 (ln 2 - u - softplus(-2u))`, finite for any `u`.
+    pub fn log_det(self, u: [f32; shm_types::ACTION_DIM]) -> f32 {
+        match self {
+            ActionSquash::Clip => 0.0,
+            ActionSquash::Tanh => u
+                .iter()
+                .map(|&x| 2.0 * (std::f32::consts::LN_2 - x - softplus(-2.0 * x)))
+                .sum(),
+        }
+    }
+}
+
+/// `ln(1 + e^x)` without overflow.
+pub fn softplus(x: f32) -> f32 {
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
 /// The model: graph network, readout and heads.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -119,6 +161,9 @@ pub struct ModelConfig {
     pub head_sizes: Vec<usize>,
     /// Initial value of the state-independent log standard deviation.
     pub log_std_init: f32,
+    /// How a Gaussian sample becomes the wheel command (`clip`, the SPEC's,
+    /// or `tanh`).
+    pub squash: ActionSquash,
     /// Seed of the weight initialisation.
     pub init_seed: u64,
 }
@@ -135,6 +180,7 @@ impl Default for ModelConfig {
             activation: Activation::Relu,
             head_sizes: vec![64],
             log_std_init: 0.0,
+            squash: ActionSquash::Clip,
             init_seed: 0,
         }
     }
