@@ -40,3 +40,18 @@ train_to() {
     return 1
   fi
 }
+
+# set_key FILE TABLE KEY VALUE: `KEY = VALUE` in [TABLE] of the config FILE,
+# replacing the key's line where FILE has one, else added under [TABLE] (the
+# table appended where FILE has none: a config may list only what it changes).
+# KEY must not also be a key of another table.
+set_key() {
+  local file="$1" table="$2" key="$3" value="$4"
+  if grep -q "^$key = " "$file"; then
+    sed -i -e "s|^$key = .*|$key = $value|" "$file"
+  elif grep -q "^\[$table\]" "$file"; then
+    sed -i -e "s|^\[$table\].*|&\n$key = $value|" "$file"
+  else
+    printf '\n[%s]\n%s = %s\n' "$table" "$key" "$value" >> "$file"
+  fi
+}

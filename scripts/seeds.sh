@@ -41,8 +41,6 @@ done
 for v in "$seeds" "$jobs"; do
   case "$v" in ''|*[!0-9]*|0) echo "seeds.sh: --seeds and --jobs must be positive numbers" >&2; exit 2 ;; esac
 done
-grep -q '^seed = ' "$config" && grep -q '^init_seed = ' "$config" \
-  || { echo "seeds.sh: $config needs its own 'seed = ' ([run]) and 'init_seed = ' ([model]) lines to set per seed" >&2; exit 2; }
 config="$(cd "$(dirname "$config")" && pwd)/$(basename "$config")"
 name="$(basename "$config" .toml)"
 at7=1000 others=500 target=""
@@ -67,11 +65,11 @@ one_seed() {
   local cfg="$runs/seed-$k.toml"
   # One gradient thread: seeds train side by side, a core each, and every
   # seed sums its gradients alike.
-  sed -e "s|^seed = .*|seed = $k|" -e "s|^init_seed = .*|init_seed = $k|" -e "s|^threads = .*|threads = 1|" \
-    "$config" > "$cfg"
-  if [ "$quick" = 1 ]; then
-    sed -i -e "s|^n_steps = .*|n_steps = 1024|" "$cfg"
-  fi
+  cp "$config" "$cfg"
+  set_key "$cfg" run seed "$k"
+  set_key "$cfg" model init_seed "$k"
+  set_key "$cfg" ppo threads 1
+  if [ "$quick" = 1 ]; then set_key "$cfg" ppo n_steps 1024; fi
   if finished "$done_dir" "${target:-$(config_iterations "$done_dir/config.toml")}"; then
     say "$name seed $k: trained before ($done_dir)"
   else
@@ -98,7 +96,7 @@ one_seed() {
   done
   say "$name seed $k: evaluated ($at7 episodes at 7 obstacles, $others at the others; mean and sample)"
 }
-export -f one_seed say last_iteration config_iterations finished train_to
+export -f one_seed say last_iteration config_iterations finished train_to set_key
 export name config runs study bin quick at7 others target
 
 say "$name: seeds 0..$((seeds - 1)), $jobs at a time; runs in $runs"

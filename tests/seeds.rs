@@ -74,16 +74,51 @@ fn a_quick_seed_study_evaluates_every_final_checkpoint_and_resumes() {
     );
 }
 
+/// Each seed's config gets its seeds and one gradient thread whether the
+/// study's config lists those keys, lists only their table, or neither (a
+/// config may list only what it changes): `set_key` of scripts/lib.sh.
 #[test]
-fn a_config_without_its_own_seed_lines_is_refused_by_name() {
-    let dir = temp_dir("seeds-refused");
-    let config = dir.join("bare.toml");
-    std::fs::write(&config, "[world]\nobstacles = 5\n").unwrap();
-    let out = seeds_quick(&dir, &config);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success());
-    assert!(stderr.contains("needs its own 'seed = '"), "{stderr}");
-    assert!(!dir.join("runs").exists(), "nothing started");
+fn a_seed_s_keys_are_set_in_any_config() {
+    let dir = temp_dir("set-key");
+    let cases = [
+        (
+            "listed",
+            "[model]\ninit_seed = 0 # a comment\n[run]\nseed = 0\n[ppo]\nthreads = 0\n",
+        ),
+        (
+            "tables",
+            "[model]\nsquash = \"tanh\"\n[run]\ncheckpoint_every = 5\n[ppo] # Table 4\nepochs = 3\n",
+        ),
+        ("bare", "[world]\nobstacles = 5\n"),
+    ];
+    for (name, text) in cases {
+        let file = dir.join(format!("{name}.toml"));
+        std::fs::write(&file, text).unwrap();
+        let out = std::process::Command::new("bash")
+            .arg("-c")
+            .arg(format!(
+                ". {}/scripts/lib.sh; f={}; set_key $f run seed 7 && set_key $f model init_seed 7 && set_key $f ppo threads 1",
+                root().display(),
+                file.display()
+            ))
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let config = model::config::Config::load(&file).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+        assert_eq!(config.run.seed, 7, "{name}");
+        assert_eq!(config.model.init_seed, 7, "{name}");
+        assert_eq!(config.ppo.threads, 1, "{name}");
+    }
+    let tables = std::fs::read_to_string(dir.join("tables.toml")).unwrap();
+    assert!(
+        tables.contains("squash = \"tanh\"") && tables.contains("epochs = 3"),
+        "{tables}"
+    );
+    std::fs::remove_dir_all(dir).unwrap();
 }
 
 /// A learner stopped by a signal exits cleanly (status 0) short of its last
