@@ -170,6 +170,20 @@ impl Dims {
     }
 }
 
+/// A layer's attention vectors, `[H, F]` each: the source's half and the
+/// destination's.
+#[derive(Clone, Copy)]
+struct Vectors<'a> {
+    src: &'a [f32],
+    dst: &'a [f32],
+}
+
+/// The gradients of the attention vectors, lane by lane, summed over groups.
+struct VectorGrads {
+    src: Vec<V>,
+    dst: Vec<V>,
+}
+
 #[inline(always)]
 fn leaky(x: V) -> V {
     x.simd_gt(V::ZERO).select(x, x * V::splat(0.2))
@@ -200,8 +214,8 @@ fn scores(a: &[f32], z: &[V], d: Dims) -> Vec<V> {
 /// The attention of a group: the softmax over the sources `v` of
 /// `LeakyReLU(s_src[v] + s_dst[u])`, for every node `u` and head `k`.
 #[inline(always)]
-fn group_attention(z: &[V], a_src: &[f32], a_dst: &[f32], d: Dims) -> GroupAttention {
-    let (s_src, s_dst) = (scores(a_src, z, d), scores(a_dst, z, d));
+fn group_attention(z: &[V], a: Vectors, d: Dims) -> GroupAttention {
+    let (s_src, s_dst) = (scores(a.src, z, d), scores(a.dst, z, d));
     let mut e = vec![V::ZERO; d.n];
     let mut alpha = vec![V::ZERO; d.n * d.n * d.h];
     for u in 0..d.n {
@@ -243,8 +257,8 @@ impl GatAttention {
 
     /// The merged output of one group (`[N, W]` per lane) and its attention.
     #[inline(always)]
-    fn forward_group(&self, z: &[V], a_src: &[f32], a_dst: &[f32], d: Dims) -> (Vec<V>, GroupAttention) {
-        let att = group_attention(z, a_src, a_dst, d);
+    fn forward_group(&self, z: &[V], a: Vectors, d: Dims) -> (Vec<V>, GroupAttention) {
+        let att = group_attention(z, a, d);
         let mut mixed = vec![V::ZERO; d.n * d.h * d.f];
         for v in 0..d.n {
             for u in 0..d.n {
@@ -278,17 +292,14 @@ impl GatAttention {
     /// `da_src`, `da_dst`, the attention vectors', from `g`, the merged
     /// output's.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     fn backward_group(
         &self,
         z: &[V],
         att: &GroupAttention,
         g: &[V],
-        a_src: &[f32],
-        a_dst: &[f32],
+        a: Vectors,
         d: Dims,
-        da_src: &mut [V],
-        da_dst: &mut [V],
+        grads: &mut VectorGrads,
     ) -> Vec<V> {
         // The gradient of every head's mix: the merge's backward.
         let g_mixed: Vec<V> = if self.concat {
@@ -323,7 +334,7 @@ impl GatAttention {
             }
         }
         // Through the softmax over v and the LeakyReLU, to the two scores.
-        let (s_src, s_dst) = (scores(a_src, z, d), scores(a_dst, z, d));
+        let (s_src, s_dst) = (scores(a.src, z, d), scores(a.dst, z, d));
         let mut ds_src = vec![V::ZERO; d.n * d.h];
         let mut ds_dst = vec![V::ZERO; d.n * d.h];
         for u in 0..d.n {
@@ -347,10 +358,12 @@ impl GatAttention {
             for k in 0..d.h {
                 let (s, t) = (ds_src[v * d.h + k], ds_dst[v * d.h + k]);
                 let head = k * d.f..(k + 1) * d.f;
-                let grads = da_src[head.clone()].iter_mut().zip(&mut da_dst[head.clone()]);
-                let vectors = a_src[head.clone()].iter().zip(&a_dst[head]);
+                let sums = grads.src[head.clone()]
+                    .iter_mut()
+                    .zip(&mut grads.dst[head.clone()]);
+                let vectors = a.src[head.clone()].iter().zip(&a.dst[head]);
                 let rows = dz[d.row(v, k)].iter_mut().zip(&z[d.row(v, k)]);
-                for (((dz, &z), (ds, dd)), (&a_s, &a_d)) in rows.zip(grads).zip(vectors) {
+                for (((dz, &z), (ds, dd)), (&a_s, &a_d)) in rows.zip(sums).zip(vectors) {
                     *ds += s * z;
                     *dd += t * z;
                     *dz += V::splat(a_s) * s + V::splat(a_d) * t;
@@ -363,63 +376,51 @@ impl GatAttention {
     /// [`GatAttention::forward_group`], compiled for AVX2 where the CPU has
     /// it (the vectors' halves then merge into one register); the
     /// arithmetic, and so every result, is the same on either path.
-    fn forward_group_fast(&self, z: &[V], a_src: &[f32], a_dst: &[f32], d: Dims) -> (Vec<V>, GroupAttention) {
+    fn forward_group_fast(&self, z: &[V], a: Vectors, d: Dims) -> (Vec<V>, GroupAttention) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2, checked just above.
-            return unsafe { self.forward_group_avx2(z, a_src, a_dst, d) };
+            return unsafe { self.forward_group_avx2(z, a, d) };
         }
-        self.forward_group(z, a_src, a_dst, d)
+        self.forward_group(z, a, d)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn forward_group_avx2(
-        &self,
-        z: &[V],
-        a_src: &[f32],
-        a_dst: &[f32],
-        d: Dims,
-    ) -> (Vec<V>, GroupAttention) {
-        self.forward_group(z, a_src, a_dst, d)
+    unsafe fn forward_group_avx2(&self, z: &[V], a: Vectors, d: Dims) -> (Vec<V>, GroupAttention) {
+        self.forward_group(z, a, d)
     }
 
     /// [`GatAttention::backward_group`], compiled for AVX2 where the CPU has it.
-    #[allow(clippy::too_many_arguments)]
     fn backward_group_fast(
         &self,
         z: &[V],
         att: &GroupAttention,
         g: &[V],
-        a_src: &[f32],
-        a_dst: &[f32],
+        a: Vectors,
         d: Dims,
-        da_src: &mut [V],
-        da_dst: &mut [V],
+        grads: &mut VectorGrads,
     ) -> Vec<V> {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2, checked just above.
-            return unsafe { self.backward_group_avx2(z, att, g, a_src, a_dst, d, da_src, da_dst) };
+            return unsafe { self.backward_group_avx2(z, att, g, a, d, grads) };
         }
-        self.backward_group(z, att, g, a_src, a_dst, d, da_src, da_dst)
+        self.backward_group(z, att, g, a, d, grads)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    #[allow(clippy::too_many_arguments)]
     unsafe fn backward_group_avx2(
         &self,
         z: &[V],
         att: &GroupAttention,
         g: &[V],
-        a_src: &[f32],
-        a_dst: &[f32],
+        a: Vectors,
         d: Dims,
-        da_src: &mut [V],
-        da_dst: &mut [V],
+        grads: &mut VectorGrads,
     ) -> Vec<V> {
-        self.backward_group(z, att, g, a_src, a_dst, d, da_src, da_dst)
+        self.backward_group(z, att, g, a, d, grads)
     }
 }
 
@@ -458,7 +459,14 @@ impl CustomOp3 for GatAttention {
         let (mut scratch, mut zv) = (Vec::new(), Vec::new());
         for first in (0..b).step_by(LANES) {
             load_vectors(z, b, n * h * f, first, &mut scratch, &mut zv);
-            let (merged, att) = self.forward_group_fast(&zv, a_src, a_dst, d);
+            let (merged, att) = self.forward_group_fast(
+                &zv,
+                Vectors {
+                    src: a_src,
+                    dst: a_dst,
+                },
+                d,
+            );
             store_vectors(&merged, b, first, &mut scratch, &mut out);
             cache.push(att);
         }
@@ -483,7 +491,14 @@ impl CustomOp3 for GatAttention {
         );
         let gs = grad.flatten_all()?.to_vec1::<f32>()?;
         let mut dz = vec![0.0f32; zs.len()];
-        let (mut da_src, mut da_dst) = (vec![V::ZERO; h * f], vec![V::ZERO; h * f]);
+        let mut grads = VectorGrads {
+            src: vec![V::ZERO; h * f],
+            dst: vec![V::ZERO; h * f],
+        };
+        let a = Vectors {
+            src: &asrc,
+            dst: &adst,
+        };
         let cached = self
             .cache
             .lock()
@@ -498,11 +513,11 @@ impl CustomOp3 for GatAttention {
             let att = match &cached {
                 Some(c) => &c[group],
                 None => {
-                    computed = group_attention(&zv, &asrc, &adst, d);
+                    computed = group_attention(&zv, a, d);
                     &computed
                 }
             };
-            let dzv = self.backward_group_fast(&zv, att, &gv, &asrc, &adst, d, &mut da_src, &mut da_dst);
+            let dzv = self.backward_group_fast(&zv, att, &gv, a, d, &mut grads);
             store_vectors(&dzv, b, first, &mut scratch, &mut dz);
         }
         // Lanes past the batch carry a zero gradient, hence zero sums.
@@ -510,8 +525,8 @@ impl CustomOp3 for GatAttention {
         let dev = z.device();
         Ok((
             Some(Tensor::from_vec(dz, (b, n, h, f), dev)?),
-            Some(Tensor::from_vec(total(&da_src), (h, f), dev)?),
-            Some(Tensor::from_vec(total(&da_dst), (h, f), dev)?),
+            Some(Tensor::from_vec(total(&grads.src), (h, f), dev)?),
+            Some(Tensor::from_vec(total(&grads.dst), (h, f), dev)?),
         ))
     }
 }
