@@ -77,18 +77,15 @@ fi
 config() {
   local name="$1" model="$2" seed="$3" readout="${4:-eq19}" heads="${5:-[64]}" mixed="${6:-[]}"
   local path="$runs/$name.toml"
-  sed -e "s|^kind = .*|kind = \"$model\"\nreadout = \"$readout\"|" \
-      -e "s|^head_sizes = .*|head_sizes = $heads|" \
-      -e "s|^init_seed = .*|init_seed = $seed|" \
-      -e "s|^seed = .*|seed = $seed|" \
-      -e "s|^threads = .*|threads = 1|" \
-      "$root/configs/paper.toml" > "$path"
-  if [ "$mixed" != "[]" ]; then
-    sed -i -e "s|^obstacles = 7 .*|obstacles = 7\nmixed_obstacles = $mixed|" "$path"
-  fi
-  if [ "$quick" = 1 ]; then
-    sed -i -e "s|^n_steps = .*|n_steps = 1024|" "$path"
-  fi
+  cp "$root/configs/paper.toml" "$path"
+  set_key "$path" model kind "\"$model\""
+  set_key "$path" model readout "\"$readout\""
+  set_key "$path" model head_sizes "$heads"
+  set_key "$path" model init_seed "$seed"
+  set_key "$path" run seed "$seed"
+  set_key "$path" ppo threads 1
+  if [ "$mixed" != "[]" ]; then set_key "$path" world mixed_obstacles "$mixed"; fi
+  if [ "$quick" = 1 ]; then set_key "$path" ppo n_steps 1024; fi
   printf '{"name": "%s", "model": "%s", "seed": %s, "readout": "%s", "head_sizes": %s, "mixed_obstacles": %s, "budget": %s, "episodes": %s, "quick": %s, "trained_by": "%s"}\n' \
     "$name" "$model" "$seed" "$readout" "$heads" "$mixed" "$budget" "$episodes" "$quick" "$trained_by" > "$runs/$name.json"
   echo "$name"
