@@ -242,9 +242,11 @@ impl World {
         action.map(|a| (a.clamp(-1.0, 1.0) + 1.0) * self.cfg.wheel_speed_scale)
     }
 
-    /// Advances one physics step under `action = (a_left, a_right)`;
-    /// refuses a NaN or infinite action (a diverged policy), which the
-    /// clamp to `[-1, 1]` would otherwise turn into wheel speeds.
+    /// Acts once: `action = (a_left, a_right)` held for `world.action_repeat`
+    /// physics steps, or until the episode ends within them. The step's
+    /// reward is their sum; it has collided now if any of them collided.
+    /// Refuses a NaN or infinite action (a diverged policy), which the clamp
+    /// to `[-1, 1]` would otherwise turn into wheel speeds.
     ///
     /// # Panics
     /// If the episode has ended: call [`World::reset`] first.
@@ -256,6 +258,26 @@ impl World {
         if !action.iter().all(|a| a.is_finite()) {
             return Err(NonFiniteAction(action));
         }
+        let mut step = self.physics_step(action);
+        for _ in 1..self.cfg.action_repeat {
+            if self.done {
+                break;
+            }
+            let next = self.physics_step(action);
+            step = Step {
+                reward: step.reward + next.reward,
+                info: StepInfo {
+                    collided_now: step.info.collided_now || next.info.collided_now,
+                    ..next.info
+                },
+                ..next
+            };
+        }
+        Ok(step)
+    }
+
+    /// One physics step under a finite action.
+    fn physics_step(&mut self, action: [f32; 2]) -> Step {
         let [omega_l, omega_r] = self.wheel_speeds(action);
         let r = self.cfg.wheel_radius;
         let v = r * (omega_l + omega_r) / 2.0;
@@ -312,7 +334,7 @@ impl World {
         }
         self.done = terminated || truncated;
         self.episode_return += reward;
-        Ok(Step {
+        Step {
             reward,
             terminated,
             truncated,
@@ -322,7 +344,7 @@ impl World {
                 success: cause == Some(EndCause::Reached) && !self.collided,
                 cause,
             },
-        })
+        }
     }
 
     /// The flat observation of SPEC section 4, `8 + 2n` values.
@@ -385,7 +407,7 @@ impl World {
         self.n_obstacles
     }
 
-    /// Steps taken in this episode.
+    /// Physics steps taken in this episode (`action_repeat` per decision).
     pub fn steps(&self) -> u32 {
         self.steps
     }
@@ -703,6 +725,48 @@ mod tests {
         };
         assert_eq!(run(42), run(42));
         assert_ne!(run(42), run(43));
+    }
+
+    #[test]
+    fn a_repeated_action_is_that_many_physics_steps_with_their_rewards_summed() {
+        let c = Config::default();
+        let mut repeating = c.world.clone();
+        repeating.action_repeat = 5;
+        for seed in [2, 17, 40] {
+            let mut once = World::new(&c.world, &c.reward).unwrap();
+            let mut held = World::new(&repeating, &c.reward).unwrap();
+            once.reset(seed);
+            held.reset(seed);
+            let mut decisions = 0;
+            while !held.is_done() {
+                let a = [(decisions % 7) as f32 / 3.5 - 1.0, 0.8];
+                let step = held.step(a).unwrap();
+                let (mut reward, mut collided_now, mut last) = (0.0f32, false, None);
+                for _ in 0..5 {
+                    if once.is_done() {
+                        break;
+                    }
+                    let s = once.step(a).unwrap();
+                    reward += s.reward;
+                    collided_now |= s.info.collided_now;
+                    last = Some(s);
+                }
+                let last = last.unwrap();
+                assert_eq!(step.reward.to_bits(), reward.to_bits(), "seed {seed}");
+                assert_eq!(step.info.collided_now, collided_now);
+                assert_eq!(
+                    (step.terminated, step.truncated, step.info.cause),
+                    (last.terminated, last.truncated, last.info.cause)
+                );
+                assert_eq!(held.state(), once.state(), "seed {seed}, decision {decisions}");
+                decisions += 1;
+            }
+            assert!(once.is_done());
+            // The episode ends on the physics step that ends it, not at the
+            // end of its decision's repeat.
+            assert_eq!(held.steps(), once.steps());
+            assert_eq!(decisions, held.steps().div_ceil(5));
+        }
     }
 
     #[test]

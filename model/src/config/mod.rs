@@ -283,6 +283,19 @@ mod tests {
     }
 
     #[test]
+    fn a_zero_action_repeat_is_refused_by_name() {
+        let err = Config::from_toml("[world]\naction_repeat = 0\n").unwrap_err();
+        assert!(err.to_string().contains("world.action_repeat"), "{err}");
+        assert_eq!(
+            Config::default().world.action_repeat,
+            1,
+            "the paper acts on every step"
+        );
+        let c = Config::from_toml("[world]\naction_repeat = 4\n").unwrap();
+        assert_eq!(c.world.action_repeat, 4);
+    }
+
+    #[test]
     fn too_many_obstacles_are_refused_by_name() {
         let err = Config::from_toml("[world]\nobstacles = 17\n").unwrap_err();
         assert!(err.to_string().contains("world.obstacles"), "{err}");

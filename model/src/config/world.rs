@@ -10,10 +10,14 @@ use shm_types::MAX_OBSTACLES;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct WorldConfig {
-    /// Physics steps per second; one step is `1 / physics_hz` seconds and the
-    /// policy acts on every step.
+    /// Physics steps per second; one step is `1 / physics_hz` seconds.
     pub physics_hz: f32,
-    /// Steps after which an episode is truncated.
+    /// Physics steps per decision (beyond the paper, whose policy acts on
+    /// every step: 1). The action holds for that many steps and their rewards
+    /// sum, so that `ppo.gamma` discounts per decision and its horizon spans
+    /// `action_repeat` times as much of an episode.
+    pub action_repeat: u32,
+    /// Physics steps after which an episode is truncated.
     pub max_steps: u32,
     /// Side of the square plane, metres (drawing only; the limit below ends episodes).
     pub map_size: f32,
@@ -73,6 +77,7 @@ impl Default for WorldConfig {
     fn default() -> Self {
         Self {
             physics_hz: 240.0,
+            action_repeat: 1,
             max_steps: 2000,
             map_size: 4.5,
             map_limit: 2.2,
@@ -119,6 +124,9 @@ impl WorldConfig {
     /// Checks every value of `[world]`.
     pub fn validate(&self) -> Result<(), ConfigError> {
         positive("world.physics_hz", self.physics_hz)?;
+        if self.action_repeat == 0 {
+            return invalid("world.action_repeat", "must be at least 1, got 0");
+        }
         if self.max_steps == 0 {
             return invalid("world.max_steps", "must be at least 1, got 0");
         }
