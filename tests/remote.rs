@@ -319,7 +319,7 @@ fn local_and_remote_run(
     config: &Path,
     name: &str,
     link: &Link,
-    poison: bool,
+    remote_hooks: &[&str],
     others: Vec<Command>,
 ) -> (PathBuf, String, Vec<String>) {
     let run = e2e::run_id(name);
@@ -375,10 +375,9 @@ fn local_and_remote_run(
     remote_cmd
         .args(["connect", "--connect", &link.connect])
         .args(&link.remote);
-    if poison {
-        remote_cmd.arg("--poison");
-    }
-    let mut remote = Reaped::spawn(remote_cmd.stderr(std::process::Stdio::null()));
+    remote_cmd.args(remote_hooks);
+    let remote_log = std::fs::File::create(dir.join(format!("{name}.remote.err"))).unwrap();
+    let mut remote = Reaped::spawn(remote_cmd.stderr(remote_log));
     assert!(wait_for(&mut remote.0, Duration::from_secs(120), "the remote actor").success());
     assert!(wait_for(&mut local.0, Duration::from_secs(20), "the local actor").success());
     let take = |r: &mut Reaped| {
@@ -454,9 +453,8 @@ fn only_a_host_with_the_run_s_certificate_joins() {
         probe(&bare, &["--no-certificate-trusting", ca.to_str().unwrap()]),
         probe(&foreign, &["--tls", foreign_certs.to_str().unwrap()]),
     ];
-    let (alone, _, _) = local_and_remote_run(&signed, &dir, &config, "alone", &link, false, Vec::new());
-    let (beside, said, heard) =
-        local_and_remote_run(&signed, &dir, &config, "beside", &link, false, strangers);
+    let (alone, _, _) = local_and_remote_run(&signed, &dir, &config, "alone", &link, &[], Vec::new());
+    let (beside, said, heard) = local_and_remote_run(&signed, &dir, &config, "beside", &link, &[], strangers);
     for (ns, what) in [(&bare, "peer sent no certificates"), (&foreign, "UnknownCA")] {
         assert!(
             said.contains(&format!("refused a remote host at {}:", ns.peer_ip)) && said.contains(what),
@@ -536,8 +534,9 @@ fn a_remote_actor_s_malformed_chunks_are_refused_and_change_nothing() {
     let dir = temp_dir("remote-poison");
     let config = e2e::small_config(&dir, 4, 300, 5);
     let link = Link::insecure(&ns);
-    let (clean, _, _) = local_and_remote_run(&ns, &dir, &config, "clean", &link, false, Vec::new());
-    let (poisoned, said, _) = local_and_remote_run(&ns, &dir, &config, "poisoned", &link, true, Vec::new());
+    let (clean, _, _) = local_and_remote_run(&ns, &dir, &config, "clean", &link, &[], Vec::new());
+    let (poisoned, said, _) =
+        local_and_remote_run(&ns, &dir, &config, "poisoned", &link, &["--poison"], Vec::new());
     for reason in [
         "reward NaN",
         "40 obstacles",
@@ -556,4 +555,43 @@ fn a_remote_actor_s_malformed_chunks_are_refused_and_change_nothing() {
             .tensors
     };
     assert!(weights(&clean) == weights(&poisoned), "the final weights differ");
+}
+
+#[test]
+fn a_remote_actor_whose_chunks_stop_arriving_renews_its_session() {
+    let Some(ns) = namespace(
+        "e2eu",
+        "a_remote_actor_whose_chunks_stop_arriving_renews_its_session",
+    ) else {
+        return;
+    };
+    let dir = temp_dir("remote-unheard");
+    let config = e2e::small_config(&dir, 4, 300, 6);
+    let link = Link::insecure(&ns);
+    // From the second iteration on (weights version 1) the remote actor's
+    // first session loses every chunk while the weights still reach it: the
+    // data path that only the learner's word mends.
+    let hooks = ["--withhold-from", "1"];
+    let (run_dir, said, _) = local_and_remote_run(&ns, &dir, &config, "unheard", &link, &hooks, Vec::new());
+    let remote = std::fs::read_to_string(dir.join("unheard.remote.err")).unwrap();
+    assert!(
+        said.contains("is connected but has sent nothing of this iteration"),
+        "{said}"
+    );
+    assert!(
+        remote.contains("the learner did not receive the chunks it sent with weights version 1"),
+        "{remote}"
+    );
+    assert!(remote.contains("it opens a new session"), "{remote}");
+    let transitions = column(&run_dir, "transitions");
+    let per_iteration: Vec<f64> = std::iter::once(transitions[0])
+        .chain(transitions.windows(2).map(|w| w[1] - w[0]))
+        .collect();
+    // Four environments of 300 steps, two an actor: the second iteration
+    // went on with the local actor's alone, and every one after it had both.
+    assert_eq!(
+        per_iteration,
+        vec![1200.0, 600.0, 1200.0, 1200.0, 1200.0, 1200.0],
+        "{said}\n{remote}"
+    );
 }

@@ -120,6 +120,11 @@ enum Command {
         /// learner's chunk check).
         #[arg(long, hide = true)]
         poison: bool,
+        /// Put no chunk of this weights version or a later one until the
+        /// session is renewed (a test hook: a data path that broke while the
+        /// weights still arrive).
+        #[arg(long, hide = true)]
+        withhold_from: Option<u64>,
     },
     /// This host's key and certificate request for a learner over TLS
     /// (needs a build with `--features zenoh`): send DIR/actor.csr to the
@@ -323,7 +328,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             link,
             learner_timeout,
             poison,
-        } => connect_remote(connect, &link, learner_timeout, poison)?,
+            withhold_from,
+        } => connect_remote(connect, &link, learner_timeout, poison, withhold_from)?,
         Command::Certs { action } => certs(action)?,
         Command::Probe {
             connect,
@@ -557,12 +563,14 @@ fn connect_remote(
     link: &actor::cli::LinkFlags,
     learner_timeout: std::time::Duration,
     poison: bool,
+    withhold_from: Option<u64>,
 ) -> anyhow::Result<()> {
     let opts = actor::process::zenoh::RemoteOptions {
         security: actor_security(&connect, link)?,
         connect,
         learner_timeout,
         poison,
+        withhold_from,
     };
     actor::process::zenoh::run_remote_actor(&opts)
         .with_context(|| format!("remote actor via {}", opts.connect))?;
@@ -575,6 +583,7 @@ fn connect_remote(
     _link: &actor::cli::LinkFlags,
     _learner_timeout: std::time::Duration,
     _poison: bool,
+    _withhold_from: Option<u64>,
 ) -> anyhow::Result<()> {
     bail!(
         "this actor is built without Zenoh: build it with `cargo build --release -p actor --features zenoh`"

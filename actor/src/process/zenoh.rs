@@ -15,15 +15,18 @@
 //! - `actors/<k>`: the liveliness token of remote actor `k`, `learner` the
 //!   learner's: a killed process or a cut link drops the token within the
 //!   session lease ([`LEASE_MS`]).
+//! - `unheard`: an [`Unheard`], learner -> actors: the learner went on
+//!   without a connected actor's chunks of an iteration.
 //!
 //! `fam-hgnn/join` (outside any run) is the learner's queryable that hands a
 //! connecting actor its slot, the run id and the run's resolved config, so
 //! that an actor host needs the same build, not the same files.
 //!
 //! A remote actor that hears nothing from the learner for
-//! [`SESSION_RENEWAL`] opens a new session and declares its slot's token
-//! again, its environments going on where they are; it gives up only after
-//! the learner timeout without a word.
+//! [`SESSION_RENEWAL`], or hears that the learner did not get the chunks it
+//! sent, opens a new session and declares its slot's token again, its
+//! environments going on where they are; it gives up only after the learner
+//! timeout without a word.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
@@ -384,6 +387,10 @@ pub struct RemoteOptions {
     pub learner_timeout: Duration,
     /// A test hook: also put one malformed chunk per iteration.
     pub poison: bool,
+    /// A test hook: the first session puts no chunk of this policy version
+    /// or a later one, as a data path that broke while the weights still
+    /// arrive.
+    pub withhold_from: Option<u64>,
 }
 
 /// Asks the learner for a slot until one is given or `timeout` passes.
@@ -442,18 +449,92 @@ fn query_weights(session: &zenoh::Session, run: &str) -> WeightsAnswer {
     }
 }
 
-/// The session has had no word from the learner for [`SESSION_RENEWAL`]:
-/// the actor opens a new one.
-#[derive(Debug)]
-struct DeafSession;
+/// The learner's word that it went on without the chunks a connected
+/// remote actor collected with weights `version`. Seen once after a cut link
+/// came back: the actor's puts went out, its session matched the learner's
+/// subscriber, and nothing arrived, iteration after iteration, while the
+/// weights still reached the actor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Unheard {
+    /// The actor whose chunks did not arrive.
+    pub actor_id: usize,
+    /// The policy version of the iteration that went on without them.
+    pub version: u64,
+}
 
-impl std::fmt::Display for DeafSession {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "no word from the learner for {SESSION_RENEWAL:?}")
+impl Unheard {
+    /// The key under the run's prefix.
+    pub const KEY: &'static str = "unheard";
+
+    /// The message's payload.
+    pub fn to_bytes(self) -> Vec<u8> {
+        serde_json::to_vec(&self).expect("two numbers serialise")
+    }
+
+    /// A payload's message; `None` for anything else.
+    pub fn from_bytes(bytes: &[u8]) -> Option<Self> {
+        serde_json::from_slice(bytes).ok()
     }
 }
 
-impl std::error::Error for DeafSession {}
+/// Why this session is taken for broken: the actor opens a new one.
+#[derive(Debug)]
+enum BrokenSession {
+    /// No word from the learner for [`SESSION_RENEWAL`].
+    Deaf,
+    /// The learner went on without the chunks this session had put.
+    Unheard {
+        /// Their policy version.
+        version: u64,
+    },
+}
+
+impl std::fmt::Display for BrokenSession {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            BrokenSession::Deaf => write!(f, "no word from the learner for {SESSION_RENEWAL:?}"),
+            BrokenSession::Unheard { version } => write!(
+                f,
+                "the learner did not receive the chunks it sent with weights version {version}"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for BrokenSession {}
+
+/// When this session first put a chunk of each policy version, and when the
+/// learner said it went without this actor's chunks of one: a word that
+/// came after the puts means they were lost on the way (one that came before
+/// them is an actor slower than the learner's patience, which a new session
+/// would not help).
+#[derive(Debug, Default)]
+struct Delivery {
+    first_put: Option<(u64, Instant)>,
+    unheard: Option<(u64, Instant)>,
+}
+
+impl Delivery {
+    /// A chunk of `version` goes out now.
+    fn put(&mut self, version: u64) {
+        if self.first_put.is_none_or(|(v, _)| v != version) {
+            self.first_put = Some((version, Instant::now()));
+        }
+    }
+
+    /// The learner says it went on without this actor's chunks of `version`.
+    fn unheard(&mut self, version: u64) {
+        self.unheard = Some((version, Instant::now()));
+    }
+
+    /// The version whose chunks this session put and the learner never got.
+    fn lost(&self) -> Option<u64> {
+        match (self.first_put, self.unheard) {
+            (Some((put, sent)), Some((unheard, said))) if put == unheard && said > sent => Some(put),
+            _ => None,
+        }
+    }
+}
 
 /// The newest weights the subscriber has heard of and this actor has not
 /// taken yet. A newer message replaces an older one, so the run's end (the
@@ -503,6 +584,10 @@ struct ZenohLink<'a> {
     weights: Arc<NewestWeights>,
     bad_layout: Arc<AtomicBool>,
     publisher: zenoh::pubsub::Publisher<'a>,
+    delivery: Arc<Mutex<Delivery>>,
+    /// A test hook: no chunk of this policy version or a later one is put,
+    /// as a broken data path loses them.
+    withhold_from: Option<u64>,
     chunks: Vec<Box<TrajectoryChunk>>,
     /// When the learner was last heard on any session: past the learner
     /// timeout the actor gives up.
@@ -520,8 +605,17 @@ impl ZenohLink<'_> {
         self.heard_here = self.learner_seen;
     }
 
+    /// [`BrokenSession::Unheard`] where the learner did not get the chunks
+    /// this session put.
+    fn check_delivery(&self) -> anyhow::Result<()> {
+        match self.delivery.lock().expect("delivery").lost() {
+            Some(version) => Err(BrokenSession::Unheard { version }.into()),
+            None => Ok(()),
+        }
+    }
+
     /// Waits until this session knows the learner's chunk subscriber: at most
-    /// [`SESSION_RENEWAL`] on this session ([`DeafSession`] then), and not past
+    /// [`SESSION_RENEWAL`] on this session ([`BrokenSession::Deaf`] then), and not past
     /// the learner timeout since the learner was last heard. After a lost link the learner can see this
     /// actor's token again before this side has the subscriber back, and a
     /// put without a matching subscriber is dropped: the learner would then
@@ -548,7 +642,7 @@ impl ZenohLink<'_> {
                 );
             }
             if started.elapsed() > SESSION_RENEWAL {
-                return Err(DeafSession.into());
+                return Err(BrokenSession::Deaf.into());
             }
             std::thread::sleep(Duration::from_millis(10));
         }
@@ -564,6 +658,9 @@ impl ActorLink for ZenohLink<'_> {
     ) -> anyhow::Result<WeightsEvent> {
         let mut last_query: Option<Instant> = None;
         loop {
+            // Before new weights are taken: the learner says it went without
+            // the last segment before it publishes the next weights.
+            self.check_delivery()?;
             if self.bad_layout.load(Ordering::Relaxed) {
                 bail!(
                     "the learner of run {} sends weights of another payload layout; rebuild both",
@@ -599,7 +696,7 @@ impl ActorLink for ZenohLink<'_> {
                 );
             }
             if self.heard_here.elapsed() > SESSION_RENEWAL {
-                return Err(DeafSession.into());
+                return Err(BrokenSession::Deaf.into());
             }
         }
     }
@@ -623,6 +720,7 @@ impl ActorLink for ZenohLink<'_> {
         if self.chunks[env].header.len == 0 {
             return Ok(());
         }
+        self.check_delivery()?;
         let learner_there = self.wait_for_learner_subscriber()?;
         let (first_env, share) = (self.chunks[0].header.env_id, self.chunks.len());
         let chunk = &mut self.chunks[env];
@@ -642,12 +740,16 @@ impl ActorLink for ZenohLink<'_> {
                 .wait()
                 .map_err(zenoh_error)?;
         }
+        let version = u64::from(chunk.header.policy_version);
+        self.delivery.lock().expect("delivery").put(version);
         // Puts are dropped while no learner is reachable: the learner drops
         // the environments it no longer hears from, so that is what it expects.
-        self.publisher
-            .put(chunk.as_bytes().to_vec())
-            .wait()
-            .map_err(zenoh_error)?;
+        if self.withhold_from.is_none_or(|from| version < from) {
+            self.publisher
+                .put(chunk.as_bytes().to_vec())
+                .wait()
+                .map_err(zenoh_error)?;
+        }
         chunk.header.seq += 1;
         chunk.header.len = 0;
         Ok(())
@@ -681,6 +783,7 @@ pub fn run_remote_actor(opts: &RemoteOptions) -> anyhow::Result<ActorExit> {
     );
     let mut session = session;
     let mut learner_seen = Instant::now();
+    let mut withhold_from = opts.withhold_from;
     loop {
         let acting = Acting {
             session: &session,
@@ -688,9 +791,10 @@ pub fn run_remote_actor(opts: &RemoteOptions) -> anyhow::Result<ActorExit> {
             actor_id: k,
             n_steps: config.ppo.n_steps,
             opts,
+            withhold_from: withhold_from.take(),
         };
         match acting.act(&mut collector, &model, &mut learner_seen) {
-            Err(e) if e.is::<DeafSession>() => {
+            Err(e) if e.is::<BrokenSession>() => {
                 crate::say!(
                     "remote actor {k}: {e}; it opens a new session to {} (its environments go on where they are)",
                     opts.connect
@@ -718,11 +822,12 @@ struct Acting<'a> {
     actor_id: usize,
     n_steps: usize,
     opts: &'a RemoteOptions,
+    withhold_from: Option<u64>,
 }
 
 impl Acting<'_> {
     /// Acts until the run ends, the process is asked to stop, or an error
-    /// ([`DeafSession`] among them). `learner_seen` carries over sessions.
+    /// ([`BrokenSession`] among them). `learner_seen` carries over sessions.
     fn act(
         &self,
         collector: &mut Collector,
@@ -751,6 +856,20 @@ impl Acting<'_> {
             )
             .wait()
             .map_err(zenoh_error)?;
+        // The learner's word that it did not get this actor's chunks.
+        let delivery = Arc::new(Mutex::new(Delivery::default()));
+        let told = delivery.clone();
+        let _unheard_sub = session
+            .declare_subscriber(key(run, Unheard::KEY))
+            .callback(move |sample| {
+                if let Some(u) = Unheard::from_bytes(&sample.payload().to_bytes()) {
+                    if u.actor_id == k {
+                        told.lock().expect("delivery").unheard(u.version);
+                    }
+                }
+            })
+            .wait()
+            .map_err(zenoh_error)?;
         let publisher = session
             .declare_publisher(key(run, "chunks"))
             .congestion_control(CongestionControl::Block)
@@ -765,6 +884,8 @@ impl Acting<'_> {
             weights,
             bad_layout,
             publisher,
+            delivery,
+            withhold_from: self.withhold_from,
             chunks: (0..collector.len())
                 // SAFETY: every bit pattern of a chunk is valid.
                 .map(|_| unsafe { Box::<TrajectoryChunk>::new_zeroed().assume_init() })
@@ -795,6 +916,35 @@ mod tests {
         let taken = newest.take(Duration::ZERO).map(|w| w.version);
         assert_eq!(taken, Some(shm_types::FINISHED_VERSION));
         assert!(newest.take(Duration::from_millis(1)).is_none(), "taken once");
+    }
+
+    #[test]
+    fn chunks_are_lost_only_where_the_learner_s_word_comes_after_their_puts() {
+        let mut d = Delivery::default();
+        d.unheard(3);
+        d.put(3);
+        assert_eq!(
+            d.lost(),
+            None,
+            "said before the puts: a slow actor, not a lost chunk"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+        d.put(3);
+        assert_eq!(
+            d.lost(),
+            None,
+            "a later put of the same version keeps the first put's time"
+        );
+        d.unheard(3);
+        assert_eq!(d.lost(), Some(3));
+        d.put(4);
+        assert_eq!(d.lost(), None, "the word was about an older version");
+        let word = Unheard {
+            actor_id: 2,
+            version: 9,
+        };
+        assert_eq!(Unheard::from_bytes(&word.to_bytes()), Some(word));
+        assert_eq!(Unheard::from_bytes(b"\x01\x02"), None);
     }
 
     #[test]

@@ -265,6 +265,11 @@ impl Gather {
         true
     }
 
+    /// The policy version this collection gathers.
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
     /// How long actor `actor` has sent nothing of this collection: since its
     /// last accepted chunk, or since the collection began. An actor that is
     /// connected but silent this long has lost its chunks on the way.

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use actor::collector::env_share;
 use actor::process::transport::WAIT_SLICE;
-use actor::process::zenoh::{key, open_session, zenoh_error, JoinReply, LinkSecurity, JOIN_KEY};
+use actor::process::zenoh::{key, open_session, zenoh_error, JoinReply, LinkSecurity, Unheard, JOIN_KEY};
 use anyhow::{bail, Context};
 use crossbeam_channel::Receiver;
 use model::config::Config;
@@ -65,6 +65,7 @@ pub struct ZenohSource {
     chunks: Receiver<Box<TrajectoryChunk>>,
     latest_weights: Arc<Mutex<Vec<u8>>>,
     weights: zenoh::pubsub::Publisher<'static>,
+    unheard: zenoh::pubsub::Publisher<'static>,
     episodes: EpisodeTracker,
     // Declarations live as long as the source, and go before the session
     // (fields drop in order).
@@ -219,6 +220,10 @@ impl ZenohSource {
             .congestion_control(CongestionControl::Block)
             .wait()
             .map_err(zenoh_error)?;
+        let unheard = session
+            .declare_publisher(key(run, Unheard::KEY))
+            .wait()
+            .map_err(zenoh_error)?;
         let token = session
             .liveliness()
             .declare_token(key(run, "learner"))
@@ -239,6 +244,7 @@ impl ZenohSource {
             chunks,
             latest_weights,
             weights,
+            unheard,
             episodes: EpisodeTracker::new(config.ppo.n_envs),
             _declarations: (liveliness, chunk_sub, join, weights_query, token),
             _session: session,
@@ -290,6 +296,8 @@ impl ZenohSource {
                 // Connected, and silent as long as an absent actor may be:
                 // its chunks were lost on the way (a link that came back can
                 // lose what was in flight), and it waits for newer weights.
+                // Tell it: its chunks go out and never arrive, a path that
+                // only a new session mends.
                 Verdict::Alive if gather.awaits(share.clone()) && gather.silent_for(k) > self.absent_after => {
                     actor::say!(
                         "learner: remote actor {k} of run {} is connected but has sent nothing of this iteration \
@@ -298,6 +306,13 @@ impl ZenohSource {
                         self.absent_after
                     );
                     gather.give_up(share);
+                    let unheard = Unheard {
+                        actor_id: k,
+                        version: gather.version(),
+                    };
+                    if let Err(e) = self.unheard.put(unheard.to_bytes()).wait() {
+                        actor::say!("learner: could not tell remote actor {k} that it is unheard: {e}");
+                    }
                 }
                 Verdict::Alive | Verdict::Waiting => {}
                 Verdict::Back => actor::say!("learner: remote actor {k} of run {} is back", self.run),
