@@ -126,12 +126,15 @@ pub fn write_seed_report(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result
     writeln!(md, "# Seed studies\n")?;
     writeln!(
         md,
-        "Written by `learner seeds-report` from the runs `scripts/seeds.sh` trained in `{}`. Every seed's \
+        "Written by `learner seeds-report` from the runs `scripts/seeds.sh` trained in {}. Every seed's \
          **final** checkpoint is evaluated (none picked), on scenes no training or validation used (evaluation \
          seed 0), deterministically (the Gaussian's mean) and with sampled actions. Each cell gives the success \
          rate and its Wilson 95% interval; below the seeds, the median, the mean and the interquartile mean (IQM: \
          the mean of the middle half of the seeds) over seeds, with bootstrap 95% intervals over seeds.\n",
-        rel(dir)
+        match rel(dir).as_str() {
+            "" => "this folder (one subfolder a config)".to_string(),
+            other => format!("`{other}`"),
+        }
     )?;
     let series: Vec<(String, Vec<&MetricsTable>)> = configs
         .iter()
@@ -337,6 +340,7 @@ mod tests {
             "the weakest seed's lowest count: 40.0% at 7 obstacles",
             "### sampled actions",
             "Not evaluated yet, left out above: seed-4.",
+            "trained in this folder (one subfolder a config)",
         ] {
             assert!(md.contains(needle), "no `{needle}` in:\n{md}");
         }
