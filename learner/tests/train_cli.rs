@@ -144,6 +144,60 @@ fn resuming_after_iteration_k_gives_the_same_iteration_k_plus_one() {
 }
 
 #[test]
+fn a_moving_average_of_the_weights_is_kept_and_resumed_bit_for_bit() {
+    let dir = temp_dir("resume-ema");
+    let tiny = std::fs::read_to_string(tiny_config(&dir)).unwrap();
+    let config = dir.join("tiny-ema.toml");
+    std::fs::write(&config, tiny.replacen("[ppo]\n", "[ppo]\nema_decay = 0.75\n", 1)).unwrap();
+    let config = config.to_str().unwrap();
+    let (straight, resumed) = (dir.join("straight"), dir.join("resumed"));
+    let (s, r) = (straight.to_str().unwrap(), resumed.to_str().unwrap());
+    let train = ["train", "--no-progress", "--stop-after"];
+    ok(&learner(
+        &[&train[..], &["2", "--config", config, "--run-dir", s]].concat(),
+    ));
+    ok(&learner(
+        &[&train[..], &["1", "--config", config, "--run-dir", r]].concat(),
+    ));
+    ok(&learner(
+        &[&train[..], &["2", "--run-dir", r, "--resume"]].concat(),
+    ));
+    let (one, two) = (
+        checkpoint(&straight, "iter-00001.safetensors"),
+        checkpoint(&straight, "iter-00002.safetensors"),
+    );
+    assert_eq!(
+        two.tensors,
+        checkpoint(&resumed, "iter-00002.safetensors").tensors,
+        "weights, Adam moments or the average differ after the resume"
+    );
+    assert_eq!(
+        metrics_without_timing(&straight),
+        metrics_without_timing(&resumed)
+    );
+    // The average after iteration 2 is 0.75 of the one after iteration 1
+    // and 0.25 of iteration 2's weights, tensor for tensor.
+    let tensor = |c: &model::checkpoint::Checkpoint, name: &str| {
+        c.tensors.iter().find(|t| t.0 == name).unwrap().2.clone()
+    };
+    let mut averaged = 0;
+    let is_weight = |name: &str| !name.starts_with("adam.") && !name.starts_with("ema.");
+    for (name, _, weights) in two.tensors.iter().filter(|t| is_weight(&t.0)) {
+        let before = tensor(&one, &format!("ema.{name}"));
+        let expected: Vec<f32> = before
+            .iter()
+            .zip(weights)
+            .map(|(e, w)| 0.75 * e + (1.0 - 0.75) * w)
+            .collect();
+        assert_eq!(tensor(&two, &format!("ema.{name}")), expected, "{name}");
+        averaged += 1;
+    }
+    assert!(averaged > 5, "every weight tensor has its average");
+    assert_ne!(tensor(&two, "ema.log_std"), tensor(&two, "log_std"));
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
 fn validation_keeps_the_best_checkpoint_and_leaves_training_alone() {
     let dir = temp_dir("validation");
     let run = |config: &str, name: &str| {

@@ -50,6 +50,10 @@ pub struct Checkpoint {
     pub metadata: HashMap<String, String>,
 }
 
+/// The prefix of the weights' moving average (`ppo.ema_decay`) in a
+/// checkpoint: the evaluated policy where the config keeps one.
+pub const EMA_PREFIX: &str = "ema.";
+
 impl Checkpoint {
     /// Adds the current values of every parameter under its own name, with `prefix`.
     pub fn add_params(&mut self, prefix: &str, params: &ParamSet) -> candle_core::Result<()> {
@@ -102,6 +106,18 @@ impl Checkpoint {
     pub fn load_params(&self, prefix: &str, params: &ParamSet) -> Result<(), String> {
         let flat = self.flat(prefix, params)?;
         params.set_flat(&flat).map_err(|e| e.to_string())
+    }
+
+    /// Loads the evaluated policy's weights into `params`: the weights'
+    /// moving average where `config` keeps one (`ppo.ema_decay`), else the
+    /// weights.
+    pub fn load_evaluated(&self, config: &crate::config::Config, params: &ParamSet) -> Result<(), String> {
+        let prefix = if config.ppo.ema_decay > 0.0 {
+            EMA_PREFIX
+        } else {
+            ""
+        };
+        self.load_params(prefix, params)
     }
 
     /// A blob by name.

@@ -39,7 +39,8 @@ pub struct NetworkPolicy {
 }
 
 impl NetworkPolicy {
-    /// Loads the weights of a checkpoint; the model is rebuilt from the run
+    /// Loads the evaluated weights of a checkpoint (the weights' moving
+    /// average where its config keeps one); the model is rebuilt from the run
     /// config the checkpoint carries. Returns the policy and that config.
     pub fn load(path: &Path) -> anyhow::Result<(Self, Config)> {
         let ckpt = Checkpoint::load(path)?;
@@ -52,7 +53,7 @@ impl NetworkPolicy {
         let config = Config::from_toml(config_text)
             .with_context(|| format!("the config inside {}", path.display()))?;
         let model = ActorCritic::new(&config.model)?;
-        ckpt.load_params("", &model.params)
+        ckpt.load_evaluated(&config, &model.params)
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         model
             .params
@@ -180,5 +181,31 @@ mod tests {
         }
         std::fs::remove_dir_all(dir).unwrap();
         assert!(NetworkPolicy::load(Path::new("/nonexistent.safetensors")).is_err());
+    }
+
+    #[test]
+    fn a_run_that_averages_its_weights_is_evaluated_by_the_average() {
+        let mut config = Config::default();
+        config.ppo.ema_decay = 0.9;
+        let model = ActorCritic::new(&config.model).unwrap();
+        let weights = model.params.to_flat().unwrap();
+        let average: Vec<f32> = weights.iter().map(|w| 0.5 * w - 0.02).collect();
+        let mut ckpt = Checkpoint::default();
+        ckpt.add_params("", &model.params).unwrap();
+        ckpt.add_flat(model::checkpoint::EMA_PREFIX, &model.params, &average);
+        ckpt.metadata.insert("config".into(), config.to_toml());
+        let dir = std::env::temp_dir().join(format!("netpolicy-ema-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("p.safetensors");
+        ckpt.save(&path).unwrap();
+        let (loaded, _) = NetworkPolicy::load(&path).unwrap();
+        assert_eq!(loaded.model.params.to_flat().unwrap(), average);
+        // Without the average in its config, the same file acts by its weights.
+        config.ppo.ema_decay = 0.0;
+        ckpt.metadata.insert("config".into(), config.to_toml());
+        ckpt.save(&path).unwrap();
+        let (loaded, _) = NetworkPolicy::load(&path).unwrap();
+        assert_eq!(loaded.model.params.to_flat().unwrap(), weights);
+        std::fs::remove_dir_all(dir).unwrap();
     }
 }

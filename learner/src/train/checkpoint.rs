@@ -5,7 +5,7 @@ use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
-use model::checkpoint::Checkpoint;
+use model::checkpoint::{Checkpoint, EMA_PREFIX};
 use model::config::Config;
 use model::ActorCritic;
 use rand::SeedableRng;
@@ -37,6 +37,9 @@ pub(crate) struct Run {
     pub(crate) model: ActorCritic,
     pub(crate) adam: Adam,
     pub(crate) state: TrainerState,
+    /// The weights' moving average (`ppo.ema_decay` above 0), flat in the
+    /// parameters' order.
+    pub(crate) ema: Option<Vec<f32>>,
 }
 
 impl Run {
@@ -53,12 +56,37 @@ impl Run {
             adam_step: 0,
             wall_seconds: 0.0,
         };
+        let ema = match config.ppo.ema_decay > 0.0 {
+            true => Some(model.params.to_flat()?),
+            false => None,
+        };
         Ok(Self {
             config: config.clone(),
             model,
             adam,
             state,
+            ema,
         })
+    }
+
+    /// Moves the weights' average towards the weights, after an update.
+    pub(crate) fn update_ema(&mut self) -> anyhow::Result<()> {
+        if let Some(ema) = &mut self.ema {
+            let decay = self.config.ppo.ema_decay;
+            let weights = self.model.params.to_flat()?;
+            for (e, w) in ema.iter_mut().zip(weights) {
+                *e = decay * *e + (1.0 - decay) * w;
+            }
+        }
+        Ok(())
+    }
+
+    /// The evaluated policy's weights: the average where the run keeps one.
+    pub(crate) fn evaluated_weights(&self) -> anyhow::Result<Vec<f32>> {
+        match &self.ema {
+            Some(ema) => Ok(ema.clone()),
+            None => Ok(self.model.params.to_flat()?),
+        }
     }
 
     /// Writes the run as it stands (with the source state last stored in
@@ -74,6 +102,9 @@ impl Run {
         ckpt.add_params("", &self.model.params)?;
         ckpt.add_flat("adam.m.", &self.model.params, &self.adam.m);
         ckpt.add_flat("adam.v.", &self.model.params, &self.adam.v);
+        if let Some(ema) = &self.ema {
+            ckpt.add_flat(EMA_PREFIX, &self.model.params, ema);
+        }
         ckpt.blobs
             .push(("trainer.state".into(), postcard::to_stdvec(&self.state)?));
         let meta = &mut ckpt.metadata;
@@ -120,6 +151,9 @@ impl Run {
         ckpt.load_params("", &run.model.params).map_err(tensors)?;
         run.adam.m = ckpt.flat("adam.m.", &run.model.params).map_err(tensors)?;
         run.adam.v = ckpt.flat("adam.v.", &run.model.params).map_err(tensors)?;
+        if run.ema.is_some() {
+            run.ema = Some(ckpt.flat(EMA_PREFIX, &run.model.params).map_err(tensors)?);
+        }
         let blob = ckpt
             .blob("trainer.state")
             .with_context(|| format!("{} has no trainer state", path.display()))?;

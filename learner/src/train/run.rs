@@ -18,6 +18,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use indicatif::{ProgressBar, ProgressStyle};
 use model::config::Config;
+use model::ActorCritic;
 
 use super::checkpoint::{
     copy_into_place, latest_checkpoint, newest_resumable, numbered_checkpoint, write_into_place, Run,
@@ -174,6 +175,11 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
     let mut buffer = RolloutBuffer::new(config.ppo.n_envs, config.ppo.n_steps, n_nodes);
     // The iteration of the newest checkpoint on disk.
     let mut checkpointed = run.state.iteration;
+    // What validation plays where the run keeps a moving average: the average.
+    let averaged = match run.ema {
+        Some(_) => Some(ActorCritic::new(&config.model)?),
+        None => None,
+    };
     while run.state.iteration < last {
         let started = Instant::now();
         // The source as the last complete iteration left it: what a stop
@@ -205,6 +211,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
                 latest_checkpoint(dir).display()
             )
         })?;
+        run.update_ema()?;
         let update_seconds = update_start.elapsed().as_secs_f64();
         let s = &mut run.state;
         s.iteration += 1;
@@ -285,7 +292,14 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         // its validation is in validation.csv (a resume redoes both otherwise).
         if let Some(v) = validator.as_mut().filter(|v| v.is_due(iteration, total)) {
             let started = Instant::now();
-            let done = v.validate(&run.model, iteration, run.state.transitions)?;
+            let evaluated = match &averaged {
+                Some(model) => {
+                    model.params.set_flat(&run.evaluated_weights()?)?;
+                    model
+                }
+                None => &run.model,
+            };
+            let done = v.validate(evaluated, iteration, run.state.transitions)?;
             events.scalars(
                 run.state.transitions,
                 [

@@ -223,7 +223,7 @@ pub fn validate_checkpoints(
             continue;
         }
         let ckpt = Checkpoint::load(&path)?;
-        ckpt.load_params("", &model.params)
+        ckpt.load_evaluated(config, &model.params)
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         let transitions = ckpt
             .metadata

@@ -335,6 +335,10 @@ mod tests {
     fn ppo_and_model_values_are_checked() {
         let err = Config::from_toml("[ppo]\nminibatch_size = 100000\n").unwrap_err();
         assert!(err.to_string().contains("ppo.minibatch_size"), "{err}");
+        for bad in ["1.0", "-0.1"] {
+            let err = Config::from_toml(&format!("[ppo]\nema_decay = {bad}\n")).unwrap_err();
+            assert!(err.to_string().contains("ppo.ema_decay"), "{err}");
+        }
         let err = Config::from_toml("[ppo]\ngamma = 1.5\n").unwrap_err();
         assert!(err.to_string().contains("ppo.gamma"), "{err}");
         let err = Config::from_toml("[model]\ngnn_sizes = []\n").unwrap_err();

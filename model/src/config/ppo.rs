@@ -50,6 +50,14 @@ pub struct PpoConfig {
     pub noise_repeat: usize,
     /// Global gradient-norm clip.
     pub max_grad_norm: f32,
+    /// Decay of an exponential moving average of the weights, updated after
+    /// every iteration's update (not the paper's: 0, none). Where it is above
+    /// 0 the average is the evaluated policy (validation, `actor eval`, the
+    /// checkpoint's `ema.` tensors), while the actors collect with the
+    /// trained weights themselves, on-policy: late checkpoints of a run swing
+    /// from one iteration to the next, and an average of the last ones
+    /// swings less.
+    pub ema_decay: f32,
     /// Iterations of collect-then-update.
     pub iterations: usize,
     /// Threads that compute a minibatch's gradient, each on its share of
@@ -82,6 +90,7 @@ impl Default for PpoConfig {
             bound_coef: 0.0,
             noise_repeat: 1,
             max_grad_norm: 0.5,
+            ema_decay: 0.0,
             iterations: 300,
             threads: 0,
         }
@@ -132,6 +141,12 @@ impl PpoConfig {
         non_negative("ppo.ent_coef", self.ent_coef)?;
         non_negative("ppo.bound_coef", self.bound_coef)?;
         at_least_one("ppo.noise_repeat", self.noise_repeat)?;
+        if !(0.0..1.0).contains(&self.ema_decay) {
+            return invalid(
+                "ppo.ema_decay",
+                format!("must be in [0, 1) (0: no average), got {}", self.ema_decay),
+            );
+        }
         if self.threads > MAX_GRADIENT_THREADS {
             return invalid(
                 "ppo.threads",
