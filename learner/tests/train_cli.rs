@@ -144,11 +144,13 @@ fn resuming_after_iteration_k_gives_the_same_iteration_k_plus_one() {
 }
 
 #[test]
-fn a_moving_average_of_the_weights_is_kept_and_resumed_bit_for_bit() {
+fn a_moving_average_and_observation_statistics_are_kept_and_resumed_bit_for_bit() {
     let dir = temp_dir("resume-ema");
     let tiny = std::fs::read_to_string(tiny_config(&dir)).unwrap();
     let config = dir.join("tiny-ema.toml");
-    std::fs::write(&config, tiny.replacen("[ppo]\n", "[ppo]\nema_decay = 0.75\n", 1)).unwrap();
+    let tiny = tiny.replacen("[ppo]\n", "[ppo]\nema_decay = 0.75\n", 1);
+    let tiny = tiny + "[model]\nnormalize_observations = true\n";
+    std::fs::write(&config, tiny).unwrap();
     let config = config.to_str().unwrap();
     let (straight, resumed) = (dir.join("straight"), dir.join("resumed"));
     let (s, r) = (straight.to_str().unwrap(), resumed.to_str().unwrap());
@@ -166,11 +168,14 @@ fn a_moving_average_of_the_weights_is_kept_and_resumed_bit_for_bit() {
         checkpoint(&straight, "iter-00001.safetensors"),
         checkpoint(&straight, "iter-00002.safetensors"),
     );
+    let resumed_two = checkpoint(&resumed, "iter-00002.safetensors");
     assert_eq!(
-        two.tensors,
-        checkpoint(&resumed, "iter-00002.safetensors").tensors,
-        "weights, Adam moments or the average differ after the resume"
+        two.tensors, resumed_two.tensors,
+        "weights, Adam moments, the average or the normalisation differ after the resume"
     );
+    let stats = |c: &model::checkpoint::Checkpoint| c.blob("obs_norm.stats").unwrap().to_vec();
+    assert_eq!(stats(&two), stats(&resumed_two), "the running statistics differ");
+    assert_ne!(stats(&one), stats(&two), "iteration 2 added to the statistics");
     assert_eq!(
         metrics_without_timing(&straight),
         metrics_without_timing(&resumed)
@@ -194,6 +199,9 @@ fn a_moving_average_of_the_weights_is_kept_and_resumed_bit_for_bit() {
     }
     assert!(averaged > 5, "every weight tensor has its average");
     assert_ne!(tensor(&two, "ema.log_std"), tensor(&two, "log_std"));
+    // The normalisation is set from the statistics: no longer the identity.
+    assert!(tensor(&two, "obs_norm.shift").iter().any(|&s| s != 0.0));
+    assert!(tensor(&two, "obs_norm.scale").iter().any(|&s| s != 1.0));
     std::fs::remove_dir_all(dir).unwrap();
 }
 

@@ -11,6 +11,7 @@ use crate::config::{ActionSquash, ModelConfig};
 use crate::encoder::Encoder;
 use crate::fam_hgnn::Dense;
 use crate::fused_mlp::FusedMlp;
+use crate::obs_norm::{ObsNorm, RunningStats};
 use crate::ops;
 use crate::params::{orthogonal, ParamSet};
 
@@ -30,6 +31,8 @@ pub struct ActorCritic {
     value_head: Head,
     /// `[ACTION_DIM]`.
     pub log_std: Tensor,
+    /// The input's normalisation, where `model.normalize_observations` asks for it.
+    pub obs_norm: Option<ObsNorm>,
     config: ModelConfig,
 }
 
@@ -69,12 +72,19 @@ impl ActorCritic {
             1.0,
         )?;
         let log_std = params.add("log_std", vec![cfg.log_std_init; ACTION_DIM], &[ACTION_DIM])?;
+        // Last: the other parameters keep the names, order and initial
+        // values they have without it.
+        let obs_norm = match cfg.normalize_observations {
+            true => Some(ObsNorm::new(&mut params)?),
+            false => None,
+        };
         Ok(Self {
             params,
             encoder,
             policy_head,
             value_head,
             log_std,
+            obs_norm,
             config: cfg.clone(),
         })
     }
@@ -86,7 +96,31 @@ impl ActorCritic {
 
     /// Action means and values of a batch.
     pub fn forward(&self, batch: &GraphBatch) -> Result<PolicyOutput> {
-        self.heads(&self.encoder.forward(batch)?)
+        self.heads(&self.encode(batch)?)
+    }
+
+    /// Sets the input normalisation from `stats` (where the model has one).
+    pub fn set_obs_norm(&self, stats: &RunningStats) -> Result<()> {
+        let (shift, scale) = stats.shift_and_scale();
+        for p in self.params.iter() {
+            let values = match p.name.as_str() {
+                "obs_norm.shift" => &shift,
+                "obs_norm.scale" => &scale,
+                _ => continue,
+            };
+            p.var
+                .set(&Tensor::from_slice(values, p.var.dims(), p.var.device())?)?;
+        }
+        Ok(())
+    }
+
+    /// The encoder's output for a batch, its input normalised first where
+    /// the model normalises.
+    fn encode(&self, batch: &GraphBatch) -> Result<Tensor> {
+        match &self.obs_norm {
+            Some(norm) => self.encoder.forward(&norm.apply(batch)?),
+            None => self.encoder.forward(batch),
+        }
     }
 
     /// Action means and values of several batches (of different graph
@@ -97,7 +131,7 @@ impl ActorCritic {
         }
         let features = batches
             .iter()
-            .map(|b| self.encoder.forward(b))
+            .map(|b| self.encode(b))
             .collect::<Result<Vec<_>>>()?;
         self.heads(&Tensor::cat(&features, 0)?)
     }

@@ -22,6 +22,7 @@ pub mod fused_mlp;
 pub mod gat;
 pub mod gcn;
 pub mod lanes;
+pub mod obs_norm;
 pub mod ops;
 pub mod params;
 pub mod seed;

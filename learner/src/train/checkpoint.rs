@@ -7,16 +7,21 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context};
 use model::checkpoint::{Checkpoint, EMA_PREFIX};
 use model::config::Config;
+use model::obs_norm::RunningStats;
 use model::ActorCritic;
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
 use serde::{Deserialize, Serialize};
 
 use crate::ppo::adam::Adam;
+use crate::ppo::rollout::RolloutBuffer;
 use crate::source::{EpisodeRecord, TransitionSource};
 
 /// Identifies the checkpoint format in its metadata.
 pub const CHECKPOINT_FORMAT: &str = "fam-hgnn-checkpoint-v1";
+
+/// The blob of the node features' running statistics.
+const OBS_STATS_BLOB: &str = "obs_norm.stats";
 
 /// The trainer's state besides the weights and Adam's moments.
 #[derive(Serialize, Deserialize)]
@@ -40,6 +45,8 @@ pub(crate) struct Run {
     /// The weights' moving average (`ppo.ema_decay` above 0), flat in the
     /// parameters' order.
     pub(crate) ema: Option<Vec<f32>>,
+    /// The node features' running statistics (`model.normalize_observations`).
+    pub(crate) obs_stats: Option<RunningStats>,
 }
 
 impl Run {
@@ -60,13 +67,30 @@ impl Run {
             true => Some(model.params.to_flat()?),
             false => None,
         };
+        let obs_stats = config.model.normalize_observations.then(RunningStats::default);
         Ok(Self {
             config: config.clone(),
             model,
             adam,
             state,
             ema,
+            obs_stats,
         })
+    }
+
+    /// Adds an iteration's node features to the running statistics and sets
+    /// the model's normalisation from them, after the update that used the
+    /// normalisation the rollout was collected with.
+    pub(crate) fn update_obs_norm(&mut self, buffer: &RolloutBuffer) -> anyhow::Result<()> {
+        if let Some(stats) = &mut self.obs_stats {
+            let graphs = buffer
+                .active_indices()
+                .into_iter()
+                .map(|i| (i, buffer.graph_nodes[i]));
+            stats.add_graphs(&buffer.nodes, buffer.n_nodes, graphs);
+            self.model.set_obs_norm(stats)?;
+        }
+        Ok(())
     }
 
     /// Moves the weights' average towards the weights, after an update.
@@ -107,6 +131,10 @@ impl Run {
         }
         ckpt.blobs
             .push(("trainer.state".into(), postcard::to_stdvec(&self.state)?));
+        if let Some(stats) = &self.obs_stats {
+            ckpt.blobs
+                .push((OBS_STATS_BLOB.into(), postcard::to_stdvec(stats)?));
+        }
         let meta = &mut ckpt.metadata;
         meta.insert("format".into(), CHECKPOINT_FORMAT.into());
         meta.insert("config".into(), self.config.to_toml());
@@ -160,6 +188,14 @@ impl Run {
         run.state = postcard::from_bytes(blob)
             .with_context(|| format!("the trainer state in {} is unreadable", path.display()))?;
         run.adam.step = run.state.adam_step;
+        if run.obs_stats.is_some() {
+            let blob = ckpt
+                .blob(OBS_STATS_BLOB)
+                .with_context(|| format!("{} has no observation statistics", path.display()))?;
+            run.obs_stats = Some(postcard::from_bytes(blob).with_context(|| {
+                format!("the observation statistics in {} are unreadable", path.display())
+            })?);
+        }
         source.restore_state(&run.state.source)?;
         Ok(run)
     }

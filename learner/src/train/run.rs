@@ -211,6 +211,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
                 latest_checkpoint(dir).display()
             )
         })?;
+        run.update_obs_norm(&buffer)?;
         run.update_ema()?;
         let update_seconds = update_start.elapsed().as_secs_f64();
         let s = &mut run.state;

@@ -164,6 +164,9 @@ pub struct ModelConfig {
     /// How a Gaussian sample becomes the wheel command (`clip`, the SPEC's,
     /// or `tanh`).
     pub squash: ActionSquash,
+    /// Normalise the node features by running statistics per node type
+    /// (beyond the paper: false), as [`crate::obs_norm`] says.
+    pub normalize_observations: bool,
     /// Seed of the weight initialisation.
     pub init_seed: u64,
 }
@@ -181,6 +184,7 @@ impl Default for ModelConfig {
             head_sizes: vec![64],
             log_std_init: 0.0,
             squash: ActionSquash::Clip,
+            normalize_observations: false,
             init_seed: 0,
         }
     }
