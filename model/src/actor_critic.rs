@@ -104,8 +104,8 @@ impl ActorCritic {
         let (shift, scale) = stats.shift_and_scale();
         for p in self.params.iter() {
             let values = match p.name.as_str() {
-                "obs_norm.shift" => &shift,
-                "obs_norm.scale" => &scale,
+                crate::obs_norm::SHIFT => &shift,
+                crate::obs_norm::SCALE => &scale,
                 _ => continue,
             };
             p.var

@@ -27,6 +27,12 @@ pub const CLIP: f32 = 10.0;
 /// Added to the variance before its square root (SB3's `epsilon`).
 pub const EPSILON: f64 = 1e-8;
 
+/// The parameter of the shift.
+pub const SHIFT: &str = "obs_norm.shift";
+
+/// The parameter of the scale.
+pub const SCALE: &str = "obs_norm.scale";
+
 /// The type of a graph's node `row`: row 0 is the robot, row 1 the target,
 /// the rest obstacles.
 pub fn node_type(row: usize) -> usize {
@@ -47,8 +53,8 @@ impl ObsNorm {
         let shape = [NODE_TYPES, NODE_FEATURES];
         let n = NODE_TYPES * NODE_FEATURES;
         Ok(Self {
-            shift: params.add("obs_norm.shift", vec![0.0; n], &shape)?,
-            scale: params.add("obs_norm.scale", vec![1.0; n], &shape)?,
+            shift: params.add(SHIFT, vec![0.0; n], &shape)?,
+            scale: params.add(SCALE, vec![1.0; n], &shape)?,
         })
     }
 

@@ -105,14 +105,6 @@ impl Run {
         Ok(())
     }
 
-    /// The evaluated policy's weights: the average where the run keeps one.
-    pub(crate) fn evaluated_weights(&self) -> anyhow::Result<Vec<f32>> {
-        match &self.ema {
-            Some(ema) => Ok(ema.clone()),
-            None => Ok(self.model.params.to_flat()?),
-        }
-    }
-
     /// Writes the run as it stands (with the source state last stored in
     /// `state.source`) to `path`; refuses non-finite weights, so that no
     /// checkpoint ever holds a diverged policy.

@@ -293,12 +293,12 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         // its validation is in validation.csv (a resume redoes both otherwise).
         if let Some(v) = validator.as_mut().filter(|v| v.is_due(iteration, total)) {
             let started = Instant::now();
-            let evaluated = match &averaged {
-                Some(model) => {
-                    model.params.set_flat(&run.evaluated_weights()?)?;
+            let evaluated = match (&averaged, &run.ema) {
+                (Some(model), Some(ema)) => {
+                    model.params.set_flat(ema)?;
                     model
                 }
-                None => &run.model,
+                _ => &run.model,
             };
             let done = v.validate(evaluated, iteration, run.state.transitions)?;
             events.scalars(
