@@ -6,10 +6,12 @@
 # with bootstrap intervals, all seeds' curves). Resumable: run it again and
 # it picks up each seed where it stopped, and skips what is done.
 #
-#   scripts/seeds.sh --config FILE [--seeds N] [--out DIR] [--jobs J] [--quick]
+#   scripts/seeds.sh --config FILE [--seeds N] [--from K] [--out DIR] [--jobs J] [--quick]
 #
 #   --config FILE  the config every seed trains (its run.seed and model.init_seed set per seed)
 #   --seeds N      seeds 0..N-1 (default 10)
+#   --from K       only seeds K..N-1 of them (default 0): a study split over
+#                  machines or sessions; the report covers every seed in DIR
 #   --out DIR      where runs/ and the results go (default: the repository);
 #                  results in DIR/results/seeds/<config name>/seed-K/, the
 #                  report in DIR/results/seeds/README.md
@@ -24,11 +26,12 @@ set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 . "$root/scripts/lib.sh"
 
-config="" seeds=10 out="$root" jobs="$(nproc)" quick=0
+config="" seeds=10 from=0 out="$root" jobs="$(nproc)" quick=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --config) config="${2:?--config needs a file}"; shift 2 ;;
     --seeds) seeds="${2:?--seeds needs a number}"; shift 2 ;;
+    --from) from="${2:?--from needs a number}"; shift 2 ;;
     --out) out="${2:?--out needs a folder}"; shift 2 ;;
     --jobs) jobs="${2:?--jobs needs a number}"; shift 2 ;;
     --quick) quick=1; shift ;;
@@ -41,6 +44,8 @@ done
 for v in "$seeds" "$jobs"; do
   case "$v" in ''|*[!0-9]*|0) echo "seeds.sh: --seeds and --jobs must be positive numbers" >&2; exit 2 ;; esac
 done
+case "$from" in ''|*[!0-9]*) echo "seeds.sh: --from must be a seed number" >&2; exit 2 ;; esac
+[ "$from" -lt "$seeds" ] || { echo "seeds.sh: --from $from leaves no seed below --seeds $seeds" >&2; exit 2; }
 config="$(cd "$(dirname "$config")" && pwd)/$(basename "$config")"
 name="$(basename "$config" .toml)"
 at7=1000 others=500 target=""
@@ -99,9 +104,9 @@ one_seed() {
 export -f one_seed say last_iteration config_iterations finished train_to set_key
 export name config runs study bin quick at7 others target
 
-say "$name: seeds 0..$((seeds - 1)), $jobs at a time; runs in $runs"
+say "$name: seeds $from..$((seeds - 1)), $jobs at a time; runs in $runs"
 # Each seed in its own shell (xargs).
-seq 0 $((seeds - 1)) | xargs -P "$jobs" -I{} bash -c 'one_seed "$@"' _ {}
+seq "$from" $((seeds - 1)) | xargs -P "$jobs" -I{} bash -c 'one_seed "$@"' _ {}
 
 "$bin/learner" seeds-report --dir "$study" --out "$study/README.md"
 say "wrote $study/README.md"
