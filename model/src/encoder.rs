@@ -66,7 +66,7 @@ impl Encoder {
     pub fn forward(&self, batch: &GraphBatch) -> Result<Tensor> {
         let (eq19, f) = match &self.network {
             Network::Typed(g) => (g.forward(batch)?, g.readout_dim() / 5),
-            Network::Gcn(g) => (eq19_of_nodes(&g.embed(batch)?)?, g.out()),
+            Network::Gcn(g) => (g.forward(batch)?, g.out()),
             Network::Gat(g) => (eq19_of_nodes(&g.embed(batch)?)?, g.out()),
             Network::Mlp(m) => return m.forward(batch),
         };

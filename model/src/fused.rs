@@ -105,7 +105,7 @@ impl FusedGnn {
 /// with the width a constant, so that the loop over `i` unrolls and `x`
 /// stays in registers; the arithmetic is the same.
 #[inline(always)]
-fn matvec_acc(acc: &mut [L], w: &[f32], x: &[L], inp: usize, scale: Option<&L>) {
+pub(crate) fn matvec_acc(acc: &mut [L], w: &[f32], x: &[L], inp: usize, scale: Option<&L>) {
     match inp {
         6 => matvec_acc_n::<6>(acc, w, x, scale),
         8 => matvec_acc_n::<8>(acc, w, x, scale),
@@ -161,7 +161,7 @@ fn matvec_acc_dyn(acc: &mut [L], w: &[f32], x: &[L], inp: usize, scale: Option<&
 /// (none for the first layer, whose input is data).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn linear_back(
+pub(crate) fn linear_back(
     p: &[f32],
     dp: &mut [L],
     w: usize,
@@ -251,7 +251,7 @@ fn linear_back_dyn(
 /// once; four `k` at a time, so that four independent sums share the loop
 /// (one alone is a chain of dependent adds).
 #[inline(always)]
-fn weighted_rows_acc(dst: &mut [L], x: &[L], rows: impl Iterator<Item = (usize, L)> + Clone) {
+pub(crate) fn weighted_rows_acc(dst: &mut [L], x: &[L], rows: impl Iterator<Item = (usize, L)> + Clone) {
     let width = dst.len();
     let mut blocks = dst.chunks_exact_mut(4);
     let mut k = 0;
@@ -280,16 +280,83 @@ fn weighted_rows_acc(dst: &mut [L], x: &[L], rows: impl Iterator<Item = (usize, 
 
 /// `d` where a gradient is wanted, none where it would go unused.
 #[inline(always)]
-fn wanted(on: bool, d: &mut [L]) -> Option<&mut [L]> {
+pub(crate) fn wanted(on: bool, d: &mut [L]) -> Option<&mut [L]> {
     on.then_some(d)
 }
 
 #[inline(always)]
-fn add_bias(acc: &mut [L], b: &[f32], scale: Option<&L>) {
+pub(crate) fn add_bias(acc: &mut [L], b: &[f32], scale: Option<&L>) {
     for (a, &bj) in acc.iter_mut().zip(b) {
         match scale {
             Some(y) => (0..LANES).for_each(|l| a[l] += y[l] * bj),
             None => (0..LANES).for_each(|l| a[l] += bj),
+        }
+    }
+}
+
+/// The Eq. (19) readout of a group's last embeddings `h` (`[node * f + k]`,
+/// robot first, target second), `[5F]`, and per feature the first obstacle
+/// holding its max and its min (the readout's gradient goes to them).
+#[inline(always)]
+pub(crate) fn eq19_readout(
+    h: &[L],
+    n: usize,
+    f: usize,
+) -> (Vec<L>, Vec<[usize; LANES]>, Vec<[usize; LANES]>) {
+    let n_obs = n - 2;
+    let mut out = vec![ZERO; 5 * f];
+    let (mut amax, mut amin) = (vec![[0usize; LANES]; f], vec![[0usize; LANES]; f]);
+    out[..f].copy_from_slice(&h[..f]);
+    out[f..2 * f].copy_from_slice(&h[f..2 * f]);
+    // Lane by lane, as vectors: the running sum, max and min, and the
+    // first obstacle holding each extremum.
+    for k in 0..f {
+        let first = h[2 * f + k];
+        let (mut sum, mut max, mut min) = (ZERO, first, first);
+        let (mut imax, mut imin) = ([0u32; LANES], [0u32; LANES]);
+        for o in 0..n_obs {
+            let v = h[(o + 2) * f + k];
+            for l in 0..LANES {
+                sum[l] += v[l];
+                if v[l] > max[l] {
+                    (max[l], imax[l]) = (v[l], o as u32);
+                }
+                if v[l] < min[l] {
+                    (min[l], imin[l]) = (v[l], o as u32);
+                }
+            }
+        }
+        out[2 * f + k] = sum.map(|x| x / n_obs as f32);
+        (out[3 * f + k], out[4 * f + k]) = (max, min);
+        amax[k] = imax.map(|i| i as usize);
+        amin[k] = imin.map(|i| i as usize);
+    }
+    (out, amax, amin)
+}
+
+/// Back through [`eq19_readout`]: the readout's gradient `dr` to the last
+/// embeddings' `dh` (zeroed, `[n * f]`): the mean's share to every obstacle,
+/// then each extremum's to the obstacle holding it.
+#[inline(always)]
+pub(crate) fn eq19_readout_back(
+    dr: &[L],
+    amax: &[[usize; LANES]],
+    amin: &[[usize; LANES]],
+    n: usize,
+    f: usize,
+    dh: &mut [L],
+) {
+    let n_obs = n - 2;
+    dh[..2 * f].copy_from_slice(&dr[..2 * f]);
+    for k in 0..f {
+        let mean = dr[2 * f + k].map(|d| d / n_obs as f32);
+        for o in 0..n_obs {
+            let d = &mut dh[(o + 2) * f + k];
+            (0..LANES).for_each(|l| d[l] += mean[l]);
+        }
+        for l in 0..LANES {
+            dh[(amax[k][l] + 2) * f + k][l] += dr[3 * f + k][l];
+            dh[(amin[k][l] + 2) * f + k][l] += dr[4 * f + k][l];
         }
     }
 }
@@ -333,7 +400,7 @@ struct BackScratch {
 
 /// `v` as `len` zeros, keeping its allocation.
 #[inline(always)]
-fn zeroed(v: &mut Vec<L>, len: usize) -> &mut [L] {
+pub(crate) fn zeroed(v: &mut Vec<L>, len: usize) -> &mut [L] {
     v.clear();
     v.resize(len, ZERO);
     v
@@ -519,45 +586,9 @@ impl FusedGnn {
             group.agg.push(agg);
             group.h.push(pre);
         }
-        (group.readout, group.argmax, group.argmin) = self.readout(&group);
+        (group.readout, group.argmax, group.argmin) =
+            eq19_readout(group.h.last().expect("the output"), n, self.last_out());
         group
-    }
-
-    /// The readout of a group, `[5F]`, and the arg-extrema per feature
-    /// (computed once, at the end of the forward pass).
-    #[inline(always)]
-    fn readout(&self, g: &Group) -> (Vec<L>, Vec<[usize; LANES]>, Vec<[usize; LANES]>) {
-        let f = self.last_out();
-        let n_obs = g.n - 2;
-        let h = g.h.last().expect("the output");
-        let mut out = vec![ZERO; 5 * f];
-        let (mut amax, mut amin) = (vec![[0usize; LANES]; f], vec![[0usize; LANES]; f]);
-        out[..f].copy_from_slice(&h[..f]);
-        out[f..2 * f].copy_from_slice(&h[f..2 * f]);
-        // Lane by lane, as vectors: the running sum, max and min, and the
-        // first obstacle holding each extremum.
-        for k in 0..f {
-            let first = h[2 * f + k];
-            let (mut sum, mut max, mut min) = (ZERO, first, first);
-            let (mut imax, mut imin) = ([0u32; LANES], [0u32; LANES]);
-            for o in 0..n_obs {
-                let v = h[(o + 2) * f + k];
-                for l in 0..LANES {
-                    sum[l] += v[l];
-                    if v[l] > max[l] {
-                        (max[l], imax[l]) = (v[l], o as u32);
-                    }
-                    if v[l] < min[l] {
-                        (min[l], imin[l]) = (v[l], o as u32);
-                    }
-                }
-            }
-            out[2 * f + k] = sum.map(|x| x / n_obs as f32);
-            (out[3 * f + k], out[4 * f + k]) = (max, min);
-            amax[k] = imax.map(|i| i as usize);
-            amin[k] = imin.map(|i| i as usize);
-        }
-        (out, amax, amin)
     }
 
     /// Accumulates the parameter gradients of one group into `dp` (lanes).
@@ -576,21 +607,7 @@ impl FusedGnn {
             ds2,
             ds4,
         } = scratch;
-        // Readout back to the last embeddings: the mean's share to every
-        // obstacle, then each extremum's to the obstacle holding it.
-        let dh_out = zeroed(dh_v, n * f);
-        dh_out[..2 * f].copy_from_slice(&dr[..2 * f]);
-        for k in 0..f {
-            let mean = dr[2 * f + k].map(|d| d / n_obs as f32);
-            for o in 0..n_obs {
-                let d = &mut dh_out[(o + 2) * f + k];
-                (0..LANES).for_each(|l| d[l] += mean[l]);
-            }
-            for l in 0..LANES {
-                dh_out[(amax[k][l] + 2) * f + k][l] += dr[3 * f + k][l];
-                dh_out[(amin[k][l] + 2) * f + k][l] += dr[4 * f + k][l];
-            }
-        }
+        eq19_readout_back(dr, amax, amin, n, f, zeroed(dh_v, n * f));
         let y = &g.y;
         for (li, shape) in self.layers.iter().enumerate().rev() {
             let (inp, out) = (shape.inp, shape.out);

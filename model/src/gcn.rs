@@ -15,6 +15,7 @@ use shm_types::NODE_FEATURES;
 use crate::batch::GraphBatch;
 use crate::config::{Activation, ModelConfig, ModelKind};
 use crate::fam_hgnn::Dense;
+use crate::fused_gcn::FusedGcn;
 use crate::ops;
 use crate::params::ParamSet;
 
@@ -25,6 +26,7 @@ pub struct Gcn {
     pub layers: Vec<Dense>,
     activation: Activation,
     fam: bool,
+    fused: FusedGcn,
 }
 
 impl Gcn {
@@ -40,6 +42,7 @@ impl Gcn {
             layers,
             activation: cfg.activation,
             fam: cfg.kind == ModelKind::FamGcn,
+            fused: FusedGcn::new(&cfg.gnn_sizes, cfg.activation),
         })
     }
 
@@ -48,7 +51,21 @@ impl Gcn {
         self.layers.last().map_or(NODE_FEATURES, |l| l.w.dims()[0])
     }
 
-    /// The node embeddings `[B, N, F]`.
+    /// The layers and the Eq. 19 readout, `[B, 5F]`: the fused op
+    /// ([`crate::fused_gcn`]), one pass over the batch with a hand-written
+    /// backward.
+    pub fn forward(&self, batch: &GraphBatch) -> Result<Tensor> {
+        let adjacency = normalised_adjacency(&batch.attention, self.fam)?;
+        let params = Dense::flat(&self.layers)?;
+        self.fused.apply(&params, &batch.nodes, &adjacency)
+    }
+
+    /// The same op by op in candle: the reference the fused op is tested against.
+    pub fn forward_unfused(&self, batch: &GraphBatch) -> Result<Tensor> {
+        crate::encoder::eq19_of_nodes(&self.embed(batch)?)
+    }
+
+    /// The node embeddings `[B, N, F]`, op by op.
     pub fn embed(&self, batch: &GraphBatch) -> Result<Tensor> {
         let (b, n, _) = batch.nodes.dims3()?;
         let norm = normalised_adjacency(&batch.attention, self.fam)?;
@@ -72,20 +89,27 @@ pub fn normalised_adjacency(attention: &Tensor, fam: bool) -> Result<Tensor> {
     let (b, n, _) = attention.dims3()?;
     let y = attention.flatten_all()?.to_vec1::<f32>()?;
     let mut out = vec![0.0f32; b * n * n];
-    for g in 0..b {
-        let a = |v: usize, u: usize| -> f32 {
-            if v == u {
-                1.0
-            } else if fam {
-                y[g * n * n + v * n + u]
-            } else {
-                1.0
-            }
-        };
-        let degree: Vec<f32> = (0..n).map(|u| (0..n).map(|v| a(v, u)).sum()).collect();
+    // `1 / sqrt(d_u)` per node: n roots a graph, where one per edge was a
+    // noticeable part of a GCN minibatch step.
+    let mut inv_sqrt_degree = vec![0.0f32; n];
+    for (a, y) in out.chunks_exact_mut(n * n).zip(y.chunks_exact(n * n)) {
         for v in 0..n {
             for u in 0..n {
-                out[g * n * n + v * n + u] = a(v, u) / (degree[v] * degree[u]).sqrt();
+                a[v * n + u] = if v == u {
+                    1.0
+                } else if fam {
+                    y[v * n + u]
+                } else {
+                    1.0
+                };
+            }
+        }
+        for (u, s) in inv_sqrt_degree.iter_mut().enumerate() {
+            *s = 1.0 / (0..n).map(|v| a[v * n + u]).sum::<f32>().sqrt();
+        }
+        for v in 0..n {
+            for u in 0..n {
+                a[v * n + u] *= inv_sqrt_degree[v] * inv_sqrt_degree[u];
             }
         }
     }

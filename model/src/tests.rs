@@ -3,6 +3,7 @@
 
 use candle_core::Tensor;
 
+use crate::encoder::Network;
 use crate::params::ParamSet;
 use crate::{ActionSquash, ActorCritic, GraphBatch, ModelConfig, ModelKind};
 
@@ -465,12 +466,15 @@ fn the_parameter_layout_is_fixed_by_the_config() {
 }
 
 #[test]
-fn the_fused_network_equals_the_op_by_op_one_in_value_and_gradient() {
+fn the_fused_networks_equal_the_op_by_op_ones_in_value_and_gradient() {
     for (kind, activation, sizes) in [
         (ModelKind::FamHgnn, crate::Activation::Relu, vec![10, 8]),
         (ModelKind::FamHgnn, crate::Activation::Tanh, vec![5, 7, 4]),
         (ModelKind::Rgcn, crate::Activation::Relu, vec![10, 8]),
         (ModelKind::FamRgcn, crate::Activation::Tanh, vec![6, 4]),
+        (ModelKind::Gcn, crate::Activation::Relu, vec![10, 8]),
+        (ModelKind::FamGcn, crate::Activation::Relu, vec![10, 8]),
+        (ModelKind::FamGcn, crate::Activation::Tanh, vec![5, 7, 4]),
     ] {
         let cfg = ModelConfig {
             kind,
@@ -493,8 +497,12 @@ fn the_fused_network_equals_the_op_by_op_one_in_value_and_gradient() {
             // 11 graphs: one whole group of eight lanes and a partial one.
             let scenes: Vec<_> = (0..11).map(|s| scene(n_obs, s + 3)).collect();
             let batch = batch_of(&scenes);
-            let fused = model.encoder.typed().unwrap().forward(&batch).unwrap();
-            let reference = model.encoder.typed().unwrap().forward_unfused(&batch).unwrap();
+            let (fused, reference) = match &model.encoder.network {
+                Network::Typed(g) => (g.forward(&batch), g.forward_unfused(&batch)),
+                Network::Gcn(g) => (g.forward(&batch), g.forward_unfused(&batch)),
+                _ => unreachable!("a fused network"),
+            };
+            let (fused, reference) = (fused.unwrap(), reference.unwrap());
             let (a, b) = (
                 fused.to_vec2::<f32>().unwrap(),
                 reference.to_vec2::<f32>().unwrap(),
