@@ -12,6 +12,12 @@ config_iterations() {
   sed -n 's/^iterations = \([0-9][0-9]*\)$/\1/p' "$1" 2>/dev/null | head -n 1
 }
 
+# keeps_average CONFIG: the resolved config keeps a moving average of the
+# weights (`ppo.ema_decay` above 0), which `actor eval` then plays.
+keeps_average() {
+  awk -F' = ' '$1 == "ema_decay" { found = 1; exit !($2 + 0 > 0) } END { if (!found) exit 1 }' "$1" 2>/dev/null
+}
+
 # finished DIR TARGET: DIR holds a final checkpoint of a run that reached
 # iteration TARGET.
 finished() {

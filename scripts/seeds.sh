@@ -20,7 +20,9 @@
 #
 # Evaluation: 1,000 episodes at 7 obstacles and 500 at 3, 5, 9, 11 and 13,
 # deterministic (eval-mean-*.json) and with sampled actions
-# (eval-sample-*.json), evaluation seed 0. FAM_HGNN_BIN names a folder of
+# (eval-sample-*.json), evaluation seed 0; where the config keeps a moving
+# average of the weights (which those play), the trained weights too
+# (eval-trained-mean-*.json). FAM_HGNN_BIN names a folder of
 # built binaries (default: a release build of this checkout).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
@@ -86,22 +88,28 @@ one_seed() {
     rm -f "$done_dir"/eval-*.json
     say "$name seed $k: trained ($(tail -n 1 "$dir/metrics.csv" | cut -d, -f1) iterations)"
   fi
-  local mode part counts episodes file
-  for mode in mean sample; do
+  # A run that keeps a moving average plays it (eval-*); its trained
+  # weights are evaluated too, deterministically (eval-trained-mean-*), to
+  # say what the average adds on the same run.
+  local evals="mean sample" weights mode part counts episodes file
+  keeps_average "$done_dir/config.toml" && evals="$evals trained-mean"
+  for mode in $evals; do
+    weights=evaluated
+    [ "$mode" = trained-mean ] && weights=trained
     for part in 7 others; do
       counts=7 episodes=$at7
       [ "$part" = others ] && counts=3,5,9,11,13 episodes=$others
       file="$done_dir/eval-$mode-$part.json"
       grep -q "\"episodes\": $episodes," "$file" 2>/dev/null && continue
-      "$bin/actor" eval --policy "$done_dir/final.safetensors" --obstacles "$counts" --mode "$mode" \
-        --episodes "$episodes" --seed 0 --json > "$file.tmp" 2>> "$log" \
+      "$bin/actor" eval --policy "$done_dir/final.safetensors" --obstacles "$counts" --mode "${mode#trained-}" \
+        --weights "$weights" --episodes "$episodes" --seed 0 --json > "$file.tmp" 2>> "$log" \
         || { say "evaluating $name seed $k ($mode) failed; see $log"; return 1; }
       mv "$file.tmp" "$file"
     done
   done
   say "$name seed $k: evaluated ($at7 episodes at 7 obstacles, $others at the others; mean and sample)"
 }
-export -f one_seed say last_iteration config_iterations finished train_to set_key
+export -f one_seed say last_iteration config_iterations finished train_to set_key keeps_average
 export name config runs study bin quick at7 others target
 
 say "$name: seeds $from..$((seeds - 1)), $jobs at a time; runs in $runs"

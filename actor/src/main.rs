@@ -9,7 +9,7 @@ use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use actor::policy::apf::Apf;
-use actor::policy::network::{ActionMode, NetworkPolicy};
+use actor::policy::network::{ActionMode, NetworkPolicy, Weights};
 use actor::policy::Policy;
 use actor::tools::eval::{evaluate, EvalRow};
 use actor::world::fam::Fam;
@@ -62,6 +62,11 @@ enum Command {
         /// `sample`, the clipped Gaussian sample (SB3's `predict` default).
         #[arg(long, value_enum, default_value = "mean")]
         mode: ActionMode,
+        /// Which weights a checkpoint plays: `evaluated`, the policy its run
+        /// validated (the weights' moving average where the run kept one), or
+        /// `trained`, the weights the actors collected with.
+        #[arg(long, value_enum, default_value = "evaluated")]
+        weights: Weights,
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
@@ -228,8 +233,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             episodes,
             seed,
             mode,
+            weights,
             json,
         } => {
+            if weights == Weights::Trained && policy == "apf" {
+                bail!("--weights trained needs a trained policy, not APF");
+            }
             for &n in &obstacles {
                 check_obstacle_count("--obstacles", n)?;
             }
@@ -241,7 +250,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 (None, path) if path != "apf" => {
                     let (_, trained) = NetworkPolicy::load(std::path::Path::new(path))?;
                     actor::say!(
-                        "actor eval: policy {path}, seed {seed}, mode {mode:?}, config the checkpoint's own"
+                        "actor eval: policy {path}, seed {seed}, mode {mode:?}, weights {weights:?}, config the checkpoint's own"
                     );
                     trained
                 }
@@ -252,7 +261,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     config
                 }
             };
-            let mut policy = load_policy(&policy, &config, mode)?;
+            let mut policy = load_policy(&policy, &config, mode, weights)?;
             let bar = if json {
                 ProgressBar::hidden()
             } else {
@@ -276,8 +285,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             bar.finish_and_clear();
             if json {
-                let report =
-                    serde_json::json!({"policy": policy.name(), "mode": mode, "seed": seed, "rows": rows});
+                let report = serde_json::json!({"policy": policy.name(), "mode": mode, "weights": weights, "seed": seed, "rows": rows});
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
                 print_table(&policy.name(), &rows);
@@ -363,7 +371,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             actor::say!("actor render: policy {policy}, seed {seed}, config {config_name}");
             let mut config = config;
             config.world.obstacles = obstacles;
-            let mut policy = load_policy(&policy, &config, ActionMode::Mean)?;
+            let mut policy = load_policy(&policy, &config, ActionMode::Mean, Weights::Evaluated)?;
             policy.check_obstacles(obstacles)?;
             let (bytes, outcome, what) = if extension == "gif" {
                 let (gif, outcome, frames) =
@@ -397,7 +405,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             actor::say!("actor explain: policy {policy}, seed {seed}, step {step}, config {config_name}");
             let mut config = config;
             config.world.obstacles = obstacles;
-            let mut policy = load_policy(&policy, &config, ActionMode::Mean)?;
+            let mut policy = load_policy(&policy, &config, ActionMode::Mean, Weights::Evaluated)?;
             policy.check_obstacles(obstacles)?;
             let x = actor::tools::explain::explain(&config, policy.as_mut(), seed, step)?;
             if json {
@@ -410,9 +418,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `apf`, or a checkpoint file acting in `mode`. A checkpoint acts in the
-/// world of `config`.
-fn load_policy(name: &str, config: &Config, mode: ActionMode) -> anyhow::Result<Box<dyn Policy>> {
+/// `apf`, or a checkpoint file (its `weights`) acting in `mode`. A
+/// checkpoint acts in the world of `config`.
+fn load_policy(
+    name: &str,
+    config: &Config,
+    mode: ActionMode,
+    weights: Weights,
+) -> anyhow::Result<Box<dyn Policy>> {
     match name {
         "apf" if mode == ActionMode::Sample => {
             bail!("--mode sample needs a trained policy; APF is deterministic")
@@ -426,7 +439,7 @@ fn load_policy(name: &str, config: &Config, mode: ActionMode) -> anyhow::Result<
                     path.display()
                 );
             }
-            let (policy, _trained_with) = NetworkPolicy::load(path)?;
+            let (policy, _trained_with) = NetworkPolicy::load_weights(path, weights)?;
             Ok(Box::new(policy.with_mode(mode)))
         }
     }

@@ -28,6 +28,19 @@ pub enum ActionMode {
     Sample,
 }
 
+/// Which of a checkpoint's weights a policy plays.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Weights {
+    /// The policy the run validated: the weights' moving average where the
+    /// run kept one (`ppo.ema_decay`), else the trained weights.
+    #[default]
+    Evaluated,
+    /// The trained weights, even where a moving average is kept: what the
+    /// actors collected with.
+    Trained,
+}
+
 /// A checkpointed network acting with its mean action (or a sample).
 pub struct NetworkPolicy {
     model: ActorCritic,
@@ -43,6 +56,11 @@ impl NetworkPolicy {
     /// average where its config keeps one); the model is rebuilt from the run
     /// config the checkpoint carries. Returns the policy and that config.
     pub fn load(path: &Path) -> anyhow::Result<(Self, Config)> {
+        Self::load_weights(path, Weights::Evaluated)
+    }
+
+    /// [`NetworkPolicy::load`] with the choice of weights.
+    pub fn load_weights(path: &Path, weights: Weights) -> anyhow::Result<(Self, Config)> {
         let ckpt = Checkpoint::load(path)?;
         let config_text = ckpt.metadata.get("config").with_context(|| {
             format!(
@@ -53,8 +71,11 @@ impl NetworkPolicy {
         let config = Config::from_toml(config_text)
             .with_context(|| format!("the config inside {}", path.display()))?;
         let model = ActorCritic::new(&config.model)?;
-        ckpt.load_evaluated(&config, &model.params)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        match weights {
+            Weights::Evaluated => ckpt.load_evaluated(&config, &model.params),
+            Weights::Trained => ckpt.load_params("", &model.params),
+        }
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         model
             .params
             .check_finite()
@@ -200,6 +221,9 @@ mod tests {
         ckpt.save(&path).unwrap();
         let (loaded, _) = NetworkPolicy::load(&path).unwrap();
         assert_eq!(loaded.model.params.to_flat().unwrap(), average);
+        // Asked for, the trained weights instead.
+        let (loaded, _) = NetworkPolicy::load_weights(&path, Weights::Trained).unwrap();
+        assert_eq!(loaded.model.params.to_flat().unwrap(), weights);
         // Without the average in its config, the same file acts by its weights.
         config.ppo.ema_decay = 0.0;
         ckpt.metadata.insert("config".into(), config.to_toml());

@@ -6,9 +6,11 @@
 //! (Agarwal et al. 2021), and all seeds' curves.
 //!
 //! Layout: `<dir>/<config>/seed-<K>/` with `metrics.csv`, `config.toml`,
-//! `final.safetensors` and the evaluations `eval-mean*.json` and
-//! `eval-sample*.json` (`actor eval --json`; the rows of a mode's files are
-//! merged, so 7 obstacles can have more episodes than the other counts).
+//! `final.safetensors` and the evaluations `eval-mean*.json`,
+//! `eval-sample*.json` and, for a run that keeps a moving average of its
+//! weights, `eval-trained*.json` (`actor eval --json`; the rows of a mode's
+//! files are merged, so 7 obstacles can have more episodes than the other
+//! counts).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -167,6 +169,11 @@ pub fn write_seed_report(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result
         for (mode, title) in [
             ("mean", "deterministic (the Gaussian's mean)"),
             ("sample", "sampled actions"),
+            (
+                "trained",
+                "the trained weights, deterministic (a run that keeps a moving average of its weights plays the \
+                 average above; these are the weights its actors collected with)",
+            ),
         ] {
             let counts: Vec<u64> = {
                 let mut c: Vec<u64> = seeds
@@ -322,6 +329,13 @@ mod tests {
                 "eval-mean-others.json",
             );
             seed_dir(&config, seed, &[(7, 0.97, 1000)], "sample", "eval-sample-7.json");
+            seed_dir(
+                &config,
+                seed,
+                &[(7, s7 - 0.05, 1000)],
+                "mean",
+                "eval-trained-mean-7.json",
+            );
         }
         // Trained, not yet evaluated.
         std::fs::create_dir_all(config.join("seed-4")).unwrap();
@@ -339,6 +353,9 @@ mod tests {
             "Episodes per seed at each obstacle count: 3: 500, 7: 1000, 13: 500.",
             "the weakest seed's lowest count: 40.0% at 7 obstacles",
             "### sampled actions",
+            // The trained weights of a run that keeps an average: their own table.
+            "### the trained weights, deterministic",
+            "| 3 | 90.0% | 35.0% [34.0, 36.0] |",
             "Not evaluated yet, left out above: seed-4.",
             "trained in this folder (one subfolder a config)",
         ] {
