@@ -67,7 +67,7 @@ impl Encoder {
         let (eq19, f) = match &self.network {
             Network::Typed(g) => (g.forward(batch)?, g.readout_dim() / 5),
             Network::Gcn(g) => (g.forward(batch)?, g.out()),
-            Network::Gat(g) => (eq19_of_nodes(&g.embed(batch)?)?, g.out()),
+            Network::Gat(g) => (g.forward(batch)?, g.out()),
             Network::Mlp(m) => return m.forward(batch),
         };
         select(&eq19, f, self.readout)

@@ -42,6 +42,7 @@ pub struct Gat {
     /// Input first.
     pub layers: Vec<GatLayer>,
     activation: Activation,
+    fused: crate::fused_gat::FusedGat,
 }
 
 impl Gat {
@@ -83,7 +84,31 @@ impl Gat {
         Ok(Self {
             layers,
             activation: cfg.activation,
+            fused: crate::fused_gat::FusedGat::new(&cfg.gnn_sizes, heads, cfg.activation),
         })
+    }
+
+    /// The layers and the Eq. 19 readout, `[B, 5F]`: the fused op
+    /// ([`crate::fused_gat`]), one pass over the batch with a hand-written
+    /// backward.
+    pub fn forward(&self, batch: &GraphBatch) -> Result<Tensor> {
+        let mut parts = Vec::new();
+        for l in &self.layers {
+            parts.extend([
+                l.w.flatten_all()?,
+                l.a_src.flatten_all()?,
+                l.a_dst.flatten_all()?,
+                l.bias.clone(),
+            ]);
+        }
+        self.fused
+            .apply(&Tensor::cat(&parts, 0)?, &batch.nodes, &batch.attention)
+    }
+
+    /// The same op by op in candle (its attention as [`GatAttention`]): the
+    /// reference the fused op is tested against.
+    pub fn forward_unfused(&self, batch: &GraphBatch) -> Result<Tensor> {
+        crate::encoder::eq19_of_nodes(&self.embed(batch)?)
     }
 
     /// The last layer's width.
@@ -91,7 +116,7 @@ impl Gat {
         self.layers.last().map_or(NODE_FEATURES, |l| l.out)
     }
 
-    /// The node embeddings `[B, N, F]`.
+    /// The node embeddings `[B, N, F]`, op by op.
     pub fn embed(&self, batch: &GraphBatch) -> Result<Tensor> {
         let mut h = batch.nodes.clone();
         for layer in &self.layers {
@@ -133,7 +158,7 @@ impl GatLayer {
 /// time they neither vectorise nor amortise candle's per-op cost. The lanes
 /// are `wide`'s explicit vectors: the compiler's own vectorisation of these
 /// short loops over `[f32; 8]` shuffled values between lanes instead.
-struct GatAttention {
+pub(crate) struct GatAttention {
     concat: bool,
     /// The forward pass's attention of every group, for the backward of the
     /// same application (each application builds its own op).
@@ -144,16 +169,17 @@ struct GatAttention {
 /// `u`, head `k`). The backward recomputes the scores (for the LeakyReLU's
 /// slope): a few multiply-adds per node, where keeping them would double
 /// the memory the forward pass fills.
-struct GroupAttention {
+#[derive(Debug)]
+pub(crate) struct GroupAttention {
     alpha: Vec<V>,
 }
 
 /// The sizes of one application.
 #[derive(Clone, Copy)]
-struct Dims {
-    n: usize,
-    h: usize,
-    f: usize,
+pub(crate) struct Dims {
+    pub(crate) n: usize,
+    pub(crate) h: usize,
+    pub(crate) f: usize,
 }
 
 impl Dims {
@@ -173,15 +199,15 @@ impl Dims {
 /// A layer's attention vectors, `[H, F]` each: the source's half and the
 /// destination's.
 #[derive(Clone, Copy)]
-struct Vectors<'a> {
-    src: &'a [f32],
-    dst: &'a [f32],
+pub(crate) struct Vectors<'a> {
+    pub(crate) src: &'a [f32],
+    pub(crate) dst: &'a [f32],
 }
 
 /// The gradients of the attention vectors, lane by lane, summed over groups.
-struct VectorGrads {
-    src: Vec<V>,
-    dst: Vec<V>,
+pub(crate) struct VectorGrads {
+    pub(crate) src: Vec<V>,
+    pub(crate) dst: Vec<V>,
 }
 
 #[inline(always)]
@@ -240,7 +266,7 @@ fn group_attention(z: &[V], a: Vectors, d: Dims) -> GroupAttention {
 }
 
 impl GatAttention {
-    fn new(concat: bool) -> Self {
+    pub(crate) fn new(concat: bool) -> Self {
         Self {
             concat,
             cache: Default::default(),
@@ -257,7 +283,7 @@ impl GatAttention {
 
     /// The merged output of one group (`[N, W]` per lane) and its attention.
     #[inline(always)]
-    fn forward_group(&self, z: &[V], a: Vectors, d: Dims) -> (Vec<V>, GroupAttention) {
+    pub(crate) fn forward_group(&self, z: &[V], a: Vectors, d: Dims) -> (Vec<V>, GroupAttention) {
         let att = group_attention(z, a, d);
         let mut mixed = vec![V::ZERO; d.n * d.h * d.f];
         for v in 0..d.n {
@@ -292,7 +318,7 @@ impl GatAttention {
     /// `da_src`, `da_dst`, the attention vectors', from `g`, the merged
     /// output's.
     #[inline(always)]
-    fn backward_group(
+    pub(crate) fn backward_group(
         &self,
         z: &[V],
         att: &GroupAttention,

@@ -18,6 +18,7 @@ pub mod config;
 pub mod encoder;
 pub mod fam_hgnn;
 pub mod fused;
+pub mod fused_gat;
 pub mod fused_gcn;
 pub mod fused_mlp;
 pub mod gat;

@@ -475,6 +475,8 @@ fn the_fused_networks_equal_the_op_by_op_ones_in_value_and_gradient() {
         (ModelKind::Gcn, crate::Activation::Relu, vec![10, 8]),
         (ModelKind::FamGcn, crate::Activation::Relu, vec![10, 8]),
         (ModelKind::FamGcn, crate::Activation::Tanh, vec![5, 7, 4]),
+        (ModelKind::Gat, crate::Activation::Relu, vec![10, 8]),
+        (ModelKind::Gat, crate::Activation::Tanh, vec![5, 7, 4]),
     ] {
         let cfg = ModelConfig {
             kind,
@@ -500,6 +502,7 @@ fn the_fused_networks_equal_the_op_by_op_ones_in_value_and_gradient() {
             let (fused, reference) = match &model.encoder.network {
                 Network::Typed(g) => (g.forward(&batch), g.forward_unfused(&batch)),
                 Network::Gcn(g) => (g.forward(&batch), g.forward_unfused(&batch)),
+                Network::Gat(g) => (g.forward(&batch), g.forward_unfused(&batch)),
                 _ => unreachable!("a fused network"),
             };
             let (fused, reference) = (fused.unwrap(), reference.unwrap());
@@ -514,7 +517,7 @@ fn the_fused_networks_equal_the_op_by_op_ones_in_value_and_gradient() {
             }
             // Gradients of a weighted sum of the readout.
             let w: Vec<f32> = (0..a.len() * a[0].len())
-                .map(|i| ((i % 5) as f32 - 2.0) * 0.3)
+                .map(|i| ((i % 5) as f32 - 1.0) * 0.3)
                 .collect();
             let w = Tensor::from_vec(w, fused.shape(), &candle_core::Device::Cpu).unwrap();
             let grads_of = |out: &Tensor| {
@@ -522,12 +525,33 @@ fn the_fused_networks_equal_the_op_by_op_ones_in_value_and_gradient() {
                 model.params.flat_grads(&loss.backward().unwrap()).unwrap()
             };
             let (ga, gb) = (grads_of(&fused), grads_of(&reference));
-            let scale = gb.iter().fold(0.0f32, |m, g| m.max(g.abs())).max(1.0);
-            for (i, (x, y)) in ga.iter().zip(&gb).enumerate() {
-                assert!(
-                    (x - y).abs() < 1e-4 * scale,
-                    "{activation:?} {n_obs} obstacles, d/dp[{i}]: {x} vs {y}"
-                );
+            // Tensor by tensor, each against its own largest gradient, so
+            // that a small tensor's (an attention vector's) counts as much
+            // as the heads'. With ReLU a pre-activation within rounding of
+            // zero may fall on either side of the kink in the two networks
+            // (GCN's and GAT's forward differ from the op-by-op one in last
+            // bits), moving a gradient by one term: a looser bound there;
+            // tanh has no kink, and a tight one.
+            // A tensor whose gradient sums to about zero is held to a
+            // thousandth of the largest gradient anywhere.
+            let relative = match activation {
+                crate::Activation::Relu => 1e-3f32,
+                crate::Activation::Tanh => 1e-4,
+            };
+            let floor = 1e-3 * gb.iter().fold(0.0f32, |m, g| m.max(g.abs()));
+            let mut at = 0;
+            for p in model.params.iter() {
+                let len = p.var.elem_count();
+                let (ta, tb) = (&ga[at..at + len], &gb[at..at + len]);
+                let scale = tb.iter().fold(floor, |m, g| m.max(g.abs()));
+                for (i, (x, y)) in ta.iter().zip(tb).enumerate() {
+                    assert!(
+                        (x - y).abs() < relative * scale,
+                        "{kind:?} {activation:?} {n_obs} obstacles, d/d{}[{i}]: {x} vs {y}",
+                        p.name
+                    );
+                }
+                at += len;
             }
         }
     }
