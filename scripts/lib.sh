@@ -18,10 +18,10 @@ keeps_average() {
   awk -F' = ' '$1 == "ema_decay" { found = 1; exit !($2 + 0 > 0) } END { if (!found) exit 1 }' "$1" 2>/dev/null
 }
 
-# finished DIR TARGET: DIR holds a final checkpoint of a run that reached
-# iteration TARGET.
+# finished DIR TARGET [CHECKPOINT]: DIR holds a final checkpoint (named
+# CHECKPOINT, default final.safetensors) of a run that reached iteration TARGET.
 finished() {
-  [ -f "$1/final.safetensors" ] && [ "$(last_iteration "$1")" = "$2" ]
+  [ -f "$1/${3:-final.safetensors}" ] && [ "$(last_iteration "$1")" = "$2" ]
 }
 
 # train_to BIN DIR CONFIG TARGET LOG: trains the run in DIR up to iteration

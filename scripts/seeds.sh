@@ -13,7 +13,8 @@
 #   --from K       only seeds K..N-1 of them (default 0): a study split over
 #                  machines or sessions; the report covers every seed in DIR
 #   --out DIR      where runs/ and the results go (default: the repository);
-#                  results in DIR/results/seeds/<config name>/seed-K/, the
+#                  results in DIR/results/seeds/<config name>/seed-K/ (config.toml,
+#                  metrics.csv, seed-K-final.safetensors, eval-*.json), the
 #                  report in DIR/results/seeds/README.md
 #   --jobs J       trainings side by side, a core each (default: nproc)
 #   --quick        a check of the pipeline: 2 short iterations, 20 episodes
@@ -69,7 +70,7 @@ say() { echo "seeds.sh: $*" >&2; }
 # Trains seed K to the end (resuming), then evaluates its final checkpoint.
 one_seed() {
   local k="$1" dir="$runs/seed-$1" done_dir="$study/$name/seed-$1" log="$runs/seed-$1.log"
-  local cfg="$runs/seed-$k.toml"
+  local cfg="$runs/seed-$k.toml" final="$done_dir/seed-$1-final.safetensors"
   # One gradient thread: seeds train side by side, a core each, and every
   # seed sums its gradients alike.
   cp "$config" "$cfg"
@@ -77,14 +78,16 @@ one_seed() {
   set_key "$cfg" model init_seed "$k"
   set_key "$cfg" ppo threads 1
   if [ "$quick" = 1 ]; then set_key "$cfg" ppo n_steps 1024; fi
-  if finished "$done_dir" "${target:-$(config_iterations "$done_dir/config.toml")}"; then
+  # (A study written before the checkpoint had its seed in its name.)
+  if [ -f "$done_dir/final.safetensors" ] && [ ! -f "$final" ]; then mv "$done_dir/final.safetensors" "$final"; fi
+  if finished "$done_dir" "${target:-$(config_iterations "$done_dir/config.toml")}" "$(basename "$final")"; then
     say "$name seed $k: trained before ($done_dir)"
   else
     train_to "$bin" "$dir" "$cfg" "$target" "$log" \
       || { say "training $name seed $k did not finish; see $log"; return 1; }
     mkdir -p "$done_dir"
     cp "$dir/metrics.csv" "$dir/config.toml" "$done_dir/"
-    cp "$dir/checkpoints/latest.safetensors" "$done_dir/final.safetensors"
+    cp "$dir/checkpoints/latest.safetensors" "$final"
     rm -f "$done_dir"/eval-*.json
     say "$name seed $k: trained ($(tail -n 1 "$dir/metrics.csv" | cut -d, -f1) iterations)"
   fi
@@ -101,7 +104,7 @@ one_seed() {
       [ "$part" = others ] && counts=3,5,9,11,13 episodes=$others
       file="$done_dir/eval-$mode-$part.json"
       grep -q "\"episodes\": $episodes," "$file" 2>/dev/null && continue
-      "$bin/actor" eval --policy "$done_dir/final.safetensors" --obstacles "$counts" --mode "${mode#trained-}" \
+      "$bin/actor" eval --policy "$final" --obstacles "$counts" --mode "${mode#trained-}" \
         --weights "$weights" --episodes "$episodes" --seed 0 --json > "$file.tmp" 2>> "$log" \
         || { say "evaluating $name seed $k ($mode) failed; see $log"; return 1; }
       mv "$file.tmp" "$file"

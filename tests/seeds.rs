@@ -5,9 +5,15 @@
 use e2e::{bin_dir, root, temp_dir};
 
 fn seeds_quick(out: &std::path::Path, config: &std::path::Path) -> std::process::Output {
+    seeds_quick_with(out, config, &["--seeds", "2", "--jobs", "2"])
+}
+
+fn seeds_quick_with(out: &std::path::Path, config: &std::path::Path, args: &[&str]) -> std::process::Output {
     std::process::Command::new("bash")
         .arg(root().join("scripts/seeds.sh"))
-        .args(["--quick", "--seeds", "2", "--jobs", "2", "--config"])
+        .arg("--quick")
+        .args(args)
+        .arg("--config")
         .arg(config)
         .arg("--out")
         .arg(out)
@@ -26,7 +32,11 @@ fn a_quick_seed_study_evaluates_every_final_checkpoint_and_resumes() {
     let study = dir.join("results/seeds/paper");
     for k in 0..2 {
         let seed = study.join(format!("seed-{k}"));
-        for file in ["metrics.csv", "config.toml", "final.safetensors"] {
+        for file in [
+            "metrics.csv",
+            "config.toml",
+            &format!("seed-{k}-final.safetensors"),
+        ] {
             assert!(seed.join(file).exists(), "no {file} for seed {k}");
         }
         let trained = std::fs::read_to_string(seed.join("config.toml")).unwrap();
@@ -72,6 +82,37 @@ fn a_quick_seed_study_evaluates_every_final_checkpoint_and_resumes() {
         before,
         "seed 0 was not trained or evaluated again"
     );
+}
+
+/// `--from K` trains only the seeds from K on; a run that keeps a moving
+/// average of its weights (configs/reliable.toml) has its trained weights
+/// evaluated beside the average, and the report gives them their own table.
+#[test]
+fn a_study_from_a_later_seed_evaluates_an_averaging_run_both_ways() {
+    let dir = temp_dir("seeds-from");
+    let out = seeds_quick_with(
+        &dir,
+        &root().join("configs/reliable.toml"),
+        &["--seeds", "2", "--from", "1"],
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let study = dir.join("results/seeds/reliable");
+    assert!(!study.join("seed-0").exists(), "seed 0 trained despite --from 1");
+    for (file, weights) in [
+        ("eval-mean-7.json", "evaluated"),
+        ("eval-trained-mean-7.json", "trained"),
+    ] {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(study.join("seed-1").join(file)).unwrap()).unwrap();
+        assert_eq!(v["weights"], weights, "{file}: {v}");
+        assert_eq!(v["mode"], "mean", "{file}: {v}");
+    }
+    let md = std::fs::read_to_string(dir.join("results/seeds/README.md")).unwrap();
+    for needle in ["1 seeds (1)", "### the trained weights, deterministic"] {
+        assert!(md.contains(needle), "no `{needle}` in:\n{md}");
+    }
+    std::fs::remove_dir_all(dir).unwrap();
 }
 
 /// Each seed's config gets its seeds and one gradient thread whether the
