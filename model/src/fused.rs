@@ -12,12 +12,13 @@
 //! The arithmetic is the one of [`crate::fam_hgnn`] (the dense per-node-type
 //! form) and is tested against it, value for value and gradient for gradient.
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{Result, Tensor};
 use shm_types::NODE_FEATURES;
 
 use crate::config::Activation;
 
-use crate::lanes::{fma_lanes, fma_scalar, L, LANES, ZERO};
+use crate::lanes::{fma_lanes, fma_scalar, lanes_mut, GroupedNetwork, GroupedOp, L, LANES, ZERO};
+use wide::f32x8 as V;
 
 /// Offsets of one layer's parameters in the flat vector (the `ParamSet`
 /// order: message weight and bias of edge types 0..7, then self-loop weight
@@ -52,9 +53,6 @@ impl LayerShape {
 pub struct FusedGnn {
     layers: Vec<LayerShape>,
     activation: Activation,
-    /// The forward pass's groups, kept for the backward of the same call
-    /// (each application gets its own op, hence its own cache).
-    cache: std::sync::Arc<std::sync::Mutex<Option<Vec<Group>>>>,
 }
 
 impl FusedGnn {
@@ -68,27 +66,12 @@ impl FusedGnn {
             layers.push(l);
             inp = out;
         }
-        Self {
-            layers,
-            activation,
-            cache: Default::default(),
-        }
-    }
-
-    /// Number of parameters the op expects.
-    pub fn param_count(&self) -> usize {
-        self.layers.iter().map(LayerShape::len).sum()
+        Self { layers, activation }
     }
 
     /// Applies the op.
     pub fn apply(&self, params: &Tensor, nodes: &Tensor, attention: &Tensor) -> Result<Tensor> {
-        let op = Self {
-            cache: Default::default(),
-            ..self.clone()
-        };
-        params
-            .contiguous()?
-            .apply_op3(&nodes.contiguous()?, &attention.contiguous()?, op)
+        GroupedOp::apply(self.clone(), params, nodes, attention)
     }
 
     fn last_out(&self) -> usize {
@@ -294,6 +277,42 @@ pub(crate) fn add_bias(acc: &mut [L], b: &[f32], scale: Option<&L>) {
     }
 }
 
+/// The activation of a layer's pre-activations, in place.
+#[inline(always)]
+pub(crate) fn activate(activation: Activation, pre: &mut [L]) {
+    match activation {
+        Activation::Relu => {
+            for v in pre.iter_mut() {
+                (0..LANES).for_each(|l| v[l] = v[l].max(0.0));
+            }
+        }
+        Activation::Tanh => {
+            for v in pre.iter_mut() {
+                (0..LANES).for_each(|l| v[l] = crate::ops::tanh_approx(v[l]));
+            }
+        }
+    }
+}
+
+/// Back through [`activate`]: `d` times the derivative, which follows from
+/// the output `y` (ReLU's as `y > 0`, which holds exactly where the
+/// pre-activation is positive; tanh's as `1 - y^2`).
+#[inline(always)]
+pub(crate) fn activation_back(activation: Activation, d: &mut [L], y: &[L]) {
+    match activation {
+        Activation::Relu => {
+            for (d, y) in d.iter_mut().zip(y) {
+                (0..LANES).for_each(|l| d[l] *= if y[l] > 0.0 { 1.0 } else { 0.0 });
+            }
+        }
+        Activation::Tanh => {
+            for (d, y) in d.iter_mut().zip(y) {
+                (0..LANES).for_each(|l| d[l] *= 1.0 - y[l] * y[l]);
+            }
+        }
+    }
+}
+
 /// The Eq. (19) readout of a group's last embeddings `h` (`[node * f + k]`,
 /// robot first, target second), `[5F]`, and per feature the first obstacle
 /// holding its max and its min (the readout's gradient goes to them).
@@ -363,7 +382,7 @@ pub(crate) fn eq19_readout_back(
 
 /// One group of up to eight graphs: inputs and every intermediate a backward needs.
 #[derive(Debug)]
-struct Group {
+pub(crate) struct Group {
     n: usize,
     /// `y[src * n + dst]`.
     y: Vec<L>,
@@ -387,7 +406,7 @@ struct Group {
 /// ones per group were a fifth of the backward's instructions under
 /// callgrind, most of it in the allocator's zeroing path).
 #[derive(Debug, Default)]
-struct BackScratch {
+pub(crate) struct BackScratch {
     dh: Vec<L>,
     dpre: Vec<L>,
     dh_in: Vec<L>,
@@ -571,18 +590,7 @@ impl FusedGnn {
                 }
             }
             // The activation, in place: `pre` becomes the next layer's input.
-            match self.activation {
-                Activation::Relu => {
-                    for v in pre.iter_mut() {
-                        (0..LANES).for_each(|l| v[l] = v[l].max(0.0));
-                    }
-                }
-                Activation::Tanh => {
-                    for v in pre.iter_mut() {
-                        (0..LANES).for_each(|l| v[l] = crate::ops::tanh_approx(v[l]));
-                    }
-                }
-            }
+            activate(self.activation, &mut pre);
             group.agg.push(agg);
             group.h.push(pre);
         }
@@ -615,18 +623,7 @@ impl FusedGnn {
             // Through the activation.
             dpre.clear();
             dpre.extend_from_slice(dh_v);
-            match self.activation {
-                Activation::Relu => {
-                    for (d, y) in dpre.iter_mut().zip(next) {
-                        (0..LANES).for_each(|l| d[l] *= if y[l] > 0.0 { 1.0 } else { 0.0 });
-                    }
-                }
-                Activation::Tanh => {
-                    for (d, y) in dpre.iter_mut().zip(next) {
-                        (0..LANES).for_each(|l| d[l] *= 1.0 - y[l] * y[l]);
-                    }
-                }
-            }
+            activation_back(self.activation, dpre, next);
             let dh_in = zeroed(dh_in_v, n * inp);
             let dagg = zeroed(dagg_v, n * inp);
             let scaled = |to: &mut Vec<L>, d: &[L], s: &L| {
@@ -736,90 +733,36 @@ impl FusedGnn {
     }
 }
 
-impl CustomOp3 for FusedGnn {
-    fn name(&self) -> &'static str {
-        "fused-gnn"
+impl GroupedNetwork for FusedGnn {
+    const NAME: &'static str = "fused-gnn";
+    type Group = Group;
+    type Scratch = BackScratch;
+
+    fn param_count(&self) -> usize {
+        self.layers.iter().map(LayerShape::len).sum()
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let slice = |s, l| crate::ops::f32_slice(s, l, "fused-gnn");
-        let (p, nodes, att) = (slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
-        let (b, n, _) = l2.shape().dims3()?;
-        if p.len() != self.param_count() || n < 3 || l3.shape().dims3()? != (b, n, n) {
-            candle_core::bail!(
-                "fused-gnn: {} parameters for {}, graphs {:?}, attention {:?}",
-                p.len(),
-                self.param_count(),
-                l2.dims(),
-                l3.dims()
-            );
-        }
-        let width = 5 * self.last_out();
-        let mut out = vec![0.0f32; b * width];
-        let mut groups = Vec::with_capacity(b.div_ceil(LANES));
-        for first in (0..b).step_by(LANES) {
-            let g = self.forward_group_fast(p, nodes, att, b, n, first);
-            let r = &g.readout;
-            for l in 0..LANES.min(b - first) {
-                for (k, v) in r.iter().enumerate() {
-                    out[(first + l) * width + k] = v[l];
-                }
-            }
-            groups.push(g);
-        }
-        *self.cache.lock().expect("the cache lock") = Some(groups);
-        Ok((CpuStorage::F32(out), Shape::from((b, width))))
+    fn out_width(&self) -> usize {
+        5 * self.last_out()
     }
 
-    fn bwd(
+    fn group_forward(
         &self,
-        params: &Tensor,
-        nodes: &Tensor,
-        att: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let p = params.to_vec1::<f32>()?;
-        let (b, n, _) = nodes.dims3()?;
-        let gr = grad.flatten_all()?.to_vec1::<f32>()?;
-        let width = 5 * self.last_out();
-        let mut dp = vec![ZERO; p.len()];
-        let cached = self.cache.lock().expect("the cache lock").take();
-        let groups = match cached.filter(|c| c.len() == b.div_ceil(LANES)) {
-            Some(groups) => groups,
-            // No forward pass of this op to reuse: redo it.
-            None => {
-                let nodes_v = nodes.flatten_all()?.to_vec1::<f32>()?;
-                let att_v = att.flatten_all()?.to_vec1::<f32>()?;
-                (0..b)
-                    .step_by(LANES)
-                    .map(|first| self.forward_group_fast(&p, &nodes_v, &att_v, b, n, first))
-                    .collect()
-            }
-        };
-        let (mut dr, mut scratch) = (Vec::new(), BackScratch::default());
-        for (g, first) in groups.into_iter().zip((0..b).step_by(LANES)) {
-            let dr = zeroed(&mut dr, width);
-            for l in 0..LANES.min(b - first) {
-                for (k, d) in dr.iter_mut().enumerate() {
-                    d[l] = gr[(first + l) * width + k];
-                }
-            }
-            self.backward_group_fast(&p, &g, dr, &mut dp, &mut scratch);
-        }
-        let flat: Vec<f32> = dp.iter().map(|x| x.iter().sum()).collect();
-        Ok((
-            Some(Tensor::from_vec(flat, p.len(), params.device())?),
-            None,
-            None,
-        ))
+        p: &[f32],
+        nodes: &[f32],
+        edges: &[f32],
+        b: usize,
+        n: usize,
+        first: usize,
+    ) -> Group {
+        self.forward_group_fast(p, nodes, edges, b, n, first)
+    }
+
+    fn group_output<'a>(&self, g: &'a Group) -> &'a [L] {
+        &g.readout
+    }
+
+    fn group_backward(&self, p: &[f32], g: &Group, dout: &[L], dp: &mut [V], scratch: &mut BackScratch) {
+        self.backward_group_fast(p, g, dout, lanes_mut(dp), scratch)
     }
 }

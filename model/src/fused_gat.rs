@@ -12,14 +12,16 @@
 //! order without fused multiply-adds, where `gemm` uses them, so a value may
 //! differ from the op-by-op one in its last bits.
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{Result, Tensor};
 use shm_types::NODE_FEATURES;
 use wide::f32x8 as V;
 
 use crate::config::Activation;
 use crate::fused::{eq19_readout, eq19_readout_back, matvec_acc};
 use crate::gat::{Dims, GatAttention, GroupAttention, VectorGrads, Vectors};
-use crate::lanes::{fma_lanes, fma_scalar, load_vectors, L, LANES, ZERO};
+use crate::lanes::{
+    fma_lanes, fma_scalar, lanes, lanes_mut, load_vectors, GroupedNetwork, GroupedOp, L, LANES, ZERO,
+};
 
 /// One layer's place in the flat parameters: its projection `[H * F, in]`
 /// (row-major), the attention vectors' halves `[H, F]` for the source and
@@ -79,13 +81,11 @@ impl LayerShape {
 pub struct FusedGat {
     layers: Vec<LayerShape>,
     activation: Activation,
-    /// The forward pass's groups, kept for the backward of the same call.
-    cache: std::sync::Arc<std::sync::Mutex<Option<Vec<Group>>>>,
 }
 
 /// One group of up to eight graphs and what its backward needs.
 #[derive(Debug)]
-struct Group {
+pub(crate) struct Group {
     n: usize,
     /// Layer inputs `h[layer][node * in + k]`, and the last layer's output.
     h: Vec<Vec<V>>,
@@ -116,27 +116,12 @@ impl FusedGat {
             inp = shape.width();
             layers.push(shape);
         }
-        Self {
-            layers,
-            activation,
-            cache: Default::default(),
-        }
-    }
-
-    /// Number of parameters the op expects.
-    pub fn param_count(&self) -> usize {
-        self.layers.iter().map(LayerShape::len).sum()
+        Self { layers, activation }
     }
 
     /// Applies the op.
     pub fn apply(&self, params: &Tensor, nodes: &Tensor, attention: &Tensor) -> Result<Tensor> {
-        let op = Self {
-            cache: Default::default(),
-            ..self.clone()
-        };
-        params
-            .contiguous()?
-            .apply_op3(&nodes.contiguous()?, &attention.contiguous()?, op)
+        GroupedOp::apply(self.clone(), params, nodes, attention)
     }
 
     fn last_out(&self) -> usize {
@@ -317,100 +302,36 @@ impl FusedGat {
     }
 }
 
-/// Vectors as plain lane arrays (the same bytes).
-#[inline(always)]
-fn lanes(v: &[V]) -> &[L] {
-    bytemuck::cast_slice(v)
-}
+impl GroupedNetwork for FusedGat {
+    const NAME: &'static str = "fused-gat";
+    type Group = Group;
+    type Scratch = ();
 
-/// [`lanes`], mutable.
-#[inline(always)]
-fn lanes_mut(v: &mut [V]) -> &mut [L] {
-    bytemuck::cast_slice_mut(v)
-}
-
-impl CustomOp3 for FusedGat {
-    fn name(&self) -> &'static str {
-        "fused-gat"
+    fn param_count(&self) -> usize {
+        self.layers.iter().map(LayerShape::len).sum()
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        _s3: &CpuStorage,
-        _l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let slice = |s, l| crate::ops::f32_slice(s, l, "fused-gat");
-        let (p, nodes) = (slice(s1, l1)?, slice(s2, l2)?);
-        let (b, n, _) = l2.shape().dims3()?;
-        if p.len() != self.param_count() || n < 3 {
-            candle_core::bail!(
-                "fused-gat: {} parameters for {}, graphs {:?}",
-                p.len(),
-                self.param_count(),
-                l2.dims()
-            );
-        }
-        let width = 5 * self.last_out();
-        let mut out = vec![0.0f32; b * width];
-        let mut groups = Vec::with_capacity(b.div_ceil(LANES));
-        for first in (0..b).step_by(LANES) {
-            let g = self.forward_group_fast(p, nodes, b, n, first);
-            for l in 0..LANES.min(b - first) {
-                for (k, v) in g.readout.iter().enumerate() {
-                    out[(first + l) * width + k] = v[l];
-                }
-            }
-            groups.push(g);
-        }
-        *self.cache.lock().expect("the cache lock") = Some(groups);
-        Ok((CpuStorage::F32(out), Shape::from((b, width))))
+    fn out_width(&self) -> usize {
+        5 * self.last_out()
     }
 
-    fn bwd(
+    fn group_forward(
         &self,
-        params: &Tensor,
-        nodes: &Tensor,
-        _attention: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let p = params.to_vec1::<f32>()?;
-        let (b, n, _) = nodes.dims3()?;
-        let gr = grad.flatten_all()?.to_vec1::<f32>()?;
-        let width = 5 * self.last_out();
-        let cached = self.cache.lock().expect("the cache lock").take();
-        let groups = match cached.filter(|c| c.len() == b.div_ceil(LANES)) {
-            Some(groups) => groups,
-            // No forward pass of this op to reuse: redo it.
-            None => {
-                let nodes_v = nodes.flatten_all()?.to_vec1::<f32>()?;
-                (0..b)
-                    .step_by(LANES)
-                    .map(|first| self.forward_group_fast(&p, &nodes_v, b, n, first))
-                    .collect()
-            }
-        };
-        let mut dp = vec![V::ZERO; p.len()];
-        let mut dr = vec![ZERO; width];
-        for (g, first) in groups.into_iter().zip((0..b).step_by(LANES)) {
-            dr.iter_mut().for_each(|d| *d = ZERO);
-            for l in 0..LANES.min(b - first) {
-                for (k, d) in dr.iter_mut().enumerate() {
-                    d[l] = gr[(first + l) * width + k];
-                }
-            }
-            self.backward_group_fast(&p, &g, &dr, &mut dp);
-        }
-        // Lanes past the batch carry a zero gradient, hence zero sums.
-        let flat: Vec<f32> = dp.iter().map(|x| x.to_array().iter().sum()).collect();
-        Ok((
-            Some(Tensor::from_vec(flat, p.len(), params.device())?),
-            None,
-            None,
-        ))
+        p: &[f32],
+        nodes: &[f32],
+        _edges: &[f32],
+        b: usize,
+        n: usize,
+        first: usize,
+    ) -> Group {
+        self.forward_group_fast(p, nodes, b, n, first)
+    }
+
+    fn group_output<'a>(&self, g: &'a Group) -> &'a [L] {
+        &g.readout
+    }
+
+    fn group_backward(&self, p: &[f32], g: &Group, dout: &[L], dp: &mut [V], _scratch: &mut ()) {
+        self.backward_group_fast(p, g, dout, dp)
     }
 }

@@ -11,14 +11,16 @@
 //! [`crate::fused`]'s kernels rather than `gemm`'s, so a value may differ from
 //! the op-by-op one in its last bits.
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{Result, Tensor};
 use shm_types::NODE_FEATURES;
 
 use crate::config::Activation;
 use crate::fused::{
-    add_bias, eq19_readout, eq19_readout_back, linear_back, matvec_acc, wanted, weighted_rows_acc, zeroed,
+    activate, activation_back, add_bias, eq19_readout, eq19_readout_back, linear_back, matvec_acc, wanted,
+    weighted_rows_acc, zeroed,
 };
-use crate::lanes::{L, LANES, ZERO};
+use crate::lanes::{lanes_mut, GroupedNetwork, GroupedOp, L, LANES, ZERO};
+use wide::f32x8 as V;
 
 /// One layer's place in the flat parameters (`Dense::flat` of the layers:
 /// the weight `[out, in]` row-major, then the bias).
@@ -43,14 +45,11 @@ impl LayerShape {
 pub struct FusedGcn {
     layers: Vec<LayerShape>,
     activation: Activation,
-    /// The forward pass's groups, kept for the backward of the same call
-    /// (each application gets its own op, hence its own cache).
-    cache: std::sync::Arc<std::sync::Mutex<Option<Vec<Group>>>>,
 }
 
 /// One group of up to eight graphs and what its backward needs.
 #[derive(Debug)]
-struct Group {
+pub(crate) struct Group {
     n: usize,
     /// The normalised adjacency, `a[src * n + dst]`.
     a: Vec<L>,
@@ -66,7 +65,7 @@ struct Group {
 
 /// The backward pass's working buffers, reused from group to group.
 #[derive(Debug, Default)]
-struct BackScratch {
+pub(crate) struct BackScratch {
     dh: Vec<L>,
     dpre: Vec<L>,
     dh_in: Vec<L>,
@@ -84,27 +83,12 @@ impl FusedGcn {
             layers.push(l);
             inp = out;
         }
-        Self {
-            layers,
-            activation,
-            cache: Default::default(),
-        }
-    }
-
-    /// Number of parameters the op expects.
-    pub fn param_count(&self) -> usize {
-        self.layers.iter().map(LayerShape::len).sum()
+        Self { layers, activation }
     }
 
     /// Applies the op.
     pub fn apply(&self, params: &Tensor, nodes: &Tensor, adjacency: &Tensor) -> Result<Tensor> {
-        let op = Self {
-            cache: Default::default(),
-            ..self.clone()
-        };
-        params
-            .contiguous()?
-            .apply_op3(&nodes.contiguous()?, &adjacency.contiguous()?, op)
+        GroupedOp::apply(self.clone(), params, nodes, adjacency)
     }
 
     fn last_out(&self) -> usize {
@@ -210,18 +194,7 @@ impl FusedGcn {
                 add_bias(row, bias, None);
             }
             // The activation, in place: `pre` becomes the next layer's input.
-            match self.activation {
-                Activation::Relu => {
-                    for v in pre.iter_mut() {
-                        (0..LANES).for_each(|l| v[l] = v[l].max(0.0));
-                    }
-                }
-                Activation::Tanh => {
-                    for v in pre.iter_mut() {
-                        (0..LANES).for_each(|l| v[l] = crate::ops::tanh_approx(v[l]));
-                    }
-                }
-            }
+            activate(self.activation, &mut pre);
             aggs.push(agg);
             h.push(pre);
         }
@@ -254,18 +227,7 @@ impl FusedGcn {
             // Through the activation.
             dpre.clear();
             dpre.extend_from_slice(dh_v);
-            match self.activation {
-                Activation::Relu => {
-                    for (d, y) in dpre.iter_mut().zip(next) {
-                        (0..LANES).for_each(|l| d[l] *= if y[l] > 0.0 { 1.0 } else { 0.0 });
-                    }
-                }
-                Activation::Tanh => {
-                    for (d, y) in dpre.iter_mut().zip(next) {
-                        (0..LANES).for_each(|l| d[l] *= 1.0 - y[l] * y[l]);
-                    }
-                }
-            }
+            activation_back(self.activation, dpre, next);
             // The first layer's input is data: no gradient to pass down.
             let down = li > 0;
             let dagg = zeroed(dagg_v, n * inp);
@@ -284,89 +246,36 @@ impl FusedGcn {
     }
 }
 
-impl CustomOp3 for FusedGcn {
-    fn name(&self) -> &'static str {
-        "fused-gcn"
+impl GroupedNetwork for FusedGcn {
+    const NAME: &'static str = "fused-gcn";
+    type Group = Group;
+    type Scratch = BackScratch;
+
+    fn param_count(&self) -> usize {
+        self.layers.iter().map(LayerShape::len).sum()
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let slice = |s, l| crate::ops::f32_slice(s, l, "fused-gcn");
-        let (p, nodes, adj) = (slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?);
-        let (b, n, _) = l2.shape().dims3()?;
-        if p.len() != self.param_count() || n < 3 || l3.shape().dims3()? != (b, n, n) {
-            candle_core::bail!(
-                "fused-gcn: {} parameters for {}, graphs {:?}, adjacency {:?}",
-                p.len(),
-                self.param_count(),
-                l2.dims(),
-                l3.dims()
-            );
-        }
-        let width = 5 * self.last_out();
-        let mut out = vec![0.0f32; b * width];
-        let mut groups = Vec::with_capacity(b.div_ceil(LANES));
-        for first in (0..b).step_by(LANES) {
-            let g = self.forward_group_fast(p, nodes, adj, b, n, first);
-            for l in 0..LANES.min(b - first) {
-                for (k, v) in g.readout.iter().enumerate() {
-                    out[(first + l) * width + k] = v[l];
-                }
-            }
-            groups.push(g);
-        }
-        *self.cache.lock().expect("the cache lock") = Some(groups);
-        Ok((CpuStorage::F32(out), Shape::from((b, width))))
+    fn out_width(&self) -> usize {
+        5 * self.last_out()
     }
 
-    fn bwd(
+    fn group_forward(
         &self,
-        params: &Tensor,
-        nodes: &Tensor,
-        adj: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let p = params.to_vec1::<f32>()?;
-        let (b, n, _) = nodes.dims3()?;
-        let gr = grad.flatten_all()?.to_vec1::<f32>()?;
-        let width = 5 * self.last_out();
-        let cached = self.cache.lock().expect("the cache lock").take();
-        let groups = match cached.filter(|c| c.len() == b.div_ceil(LANES)) {
-            Some(groups) => groups,
-            // No forward pass of this op to reuse: redo it.
-            None => {
-                let nodes_v = nodes.flatten_all()?.to_vec1::<f32>()?;
-                let adj_v = adj.flatten_all()?.to_vec1::<f32>()?;
-                (0..b)
-                    .step_by(LANES)
-                    .map(|first| self.forward_group_fast(&p, &nodes_v, &adj_v, b, n, first))
-                    .collect()
-            }
-        };
-        let mut dp = vec![ZERO; p.len()];
-        let (mut dr, mut scratch) = (Vec::new(), BackScratch::default());
-        for (g, first) in groups.into_iter().zip((0..b).step_by(LANES)) {
-            let dr = zeroed(&mut dr, width);
-            for l in 0..LANES.min(b - first) {
-                for (k, d) in dr.iter_mut().enumerate() {
-                    d[l] = gr[(first + l) * width + k];
-                }
-            }
-            self.backward_group_fast(&p, &g, dr, &mut dp, &mut scratch);
-        }
-        let flat: Vec<f32> = dp.iter().map(|x| x.iter().sum()).collect();
-        Ok((
-            Some(Tensor::from_vec(flat, p.len(), params.device())?),
-            None,
-            None,
-        ))
+        p: &[f32],
+        nodes: &[f32],
+        edges: &[f32],
+        b: usize,
+        n: usize,
+        first: usize,
+    ) -> Group {
+        self.forward_group_fast(p, nodes, edges, b, n, first)
+    }
+
+    fn group_output<'a>(&self, g: &'a Group) -> &'a [L] {
+        &g.readout
+    }
+
+    fn group_backward(&self, p: &[f32], g: &Group, dout: &[L], dp: &mut [V], scratch: &mut BackScratch) {
+        self.backward_group_fast(p, g, dout, lanes_mut(dp), scratch)
     }
 }
