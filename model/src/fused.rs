@@ -17,7 +17,7 @@ use shm_types::NODE_FEATURES;
 
 use crate::config::Activation;
 
-use crate::lanes::{fma_lanes, fma_scalar, lanes_mut, GroupedNetwork, GroupedOp, L, LANES, ZERO};
+use crate::lanes::{fma_lanes, fma_scalar, lanes_mut, load_group, GroupedNetwork, GroupedOp, L, LANES, ZERO};
 use wide::f32x8 as V;
 
 /// Offsets of one layer's parameters in the flat vector (the `ParamSet`
@@ -494,21 +494,9 @@ impl FusedGnn {
         n: usize,
         first: usize,
     ) -> Group {
-        let nf = n * NODE_FEATURES;
-        let mut h0 = vec![ZERO; nf];
-        let mut y = vec![ZERO; n * n];
-        for l in 0..LANES {
-            let g = first + l;
-            if g >= b {
-                break;
-            }
-            for (k, v) in nodes[g * nf..(g + 1) * nf].iter().enumerate() {
-                h0[k][l] = *v;
-            }
-            for (k, v) in att[g * n * n..(g + 1) * n * n].iter().enumerate() {
-                y[k][l] = *v;
-            }
-        }
+        let (mut h0, mut y) = (Vec::new(), Vec::new());
+        load_group(nodes, b, n * NODE_FEATURES, first, &mut h0);
+        load_group(att, b, n * n, first, &mut y);
         let n_obs = n - 2;
         let mut ysum = vec![ZERO; n];
         for (u, s) in ysum.iter_mut().enumerate() {

@@ -19,7 +19,7 @@ use crate::fused::{
     activate, activation_back, add_bias, eq19_readout, eq19_readout_back, linear_back, matvec_acc, wanted,
     weighted_rows_acc, zeroed,
 };
-use crate::lanes::{lanes_mut, GroupedNetwork, GroupedOp, L, LANES, ZERO};
+use crate::lanes::{lanes_mut, load_group, GroupedNetwork, GroupedOp, L, LANES, ZERO};
 use wide::f32x8 as V;
 
 /// One layer's place in the flat parameters (`Dense::flat` of the layers:
@@ -162,18 +162,9 @@ impl FusedGcn {
         n: usize,
         first: usize,
     ) -> Group {
-        let nf = n * NODE_FEATURES;
-        let mut h0 = vec![ZERO; nf];
-        let mut a = vec![ZERO; n * n];
-        for l in 0..LANES.min(b - first) {
-            let g = first + l;
-            for (k, v) in nodes[g * nf..(g + 1) * nf].iter().enumerate() {
-                h0[k][l] = *v;
-            }
-            for (k, v) in adj[g * n * n..(g + 1) * n * n].iter().enumerate() {
-                a[k][l] = *v;
-            }
-        }
+        let (mut h0, mut a) = (Vec::new(), Vec::new());
+        load_group(nodes, b, n * NODE_FEATURES, first, &mut h0);
+        load_group(adj, b, n * n, first, &mut a);
         let mut h = vec![h0];
         let mut aggs = Vec::with_capacity(self.layers.len());
         for shape in &self.layers {
