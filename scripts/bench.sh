@@ -11,8 +11,8 @@
 # chunk check (bench-transport; 2b a remote actor's chunk over Zenoh, TLS
 # and plain TCP, bench-zenoh),
 # 3 collection throughput against actors (bench-collect), 4 the learner
-# (bench-update on one thread and on every core, every model's step, and the
-# iteration split of section 5's run), 5 end to end (scripts/launch.sh on configs/paper.toml:
+# (bench-update on one thread and on every core, the same step in PyTorch
+# beside it, every model's step, and the iteration split of section 5's run), 5 end to end (scripts/launch.sh on configs/paper.toml:
 # the whole 300-iteration paper run, about ten minutes; one iteration with
 # --quick).
 set -euo pipefail
@@ -88,11 +88,39 @@ record collect "learner bench-collect --actors $collect_actors --envs $collect_e
 "$bin/learner" bench-collect --actors "$collect_actors" --envs "$collect_envs" --steps "$collect_steps" \
   --iterations "$collect_iters" --json > "$work/collect.json"
 
-say "[4/5] the PPO minibatch step, on one thread and on $cores ($update_reps interleaved runs each)"
+# The same step in PyTorch, from PyPI into target/torch-venv once by a full
+# run (a few GB with its CUDA libraries, which a CPU run loads but does not
+# use), or the Python that TORCH_PYTHON names.
+torch_python="${TORCH_PYTHON:-$root/target/torch-venv/bin/python}"
+if ! "$torch_python" -c 'import torch' 2> /dev/null; then
+  if [ -n "${TORCH_PYTHON:-}" ]; then
+    echo "TORCH_PYTHON=$TORCH_PYTHON cannot import torch" > "$work/torch-skipped.txt"
+  elif [ "$quick" = 1 ]; then
+    echo "a quick run installs no PyTorch; a full run puts it in target/torch-venv" > "$work/torch-skipped.txt"
+  elif ! command -v python3 > /dev/null; then
+    echo "no python3 on this machine" > "$work/torch-skipped.txt"
+  else
+    say "installing PyTorch from PyPI into target/torch-venv (once)"
+    { python3 -m venv "$root/target/torch-venv" && "$root/target/torch-venv/bin/pip" install --quiet torch; } >&2 ||
+      echo "PyTorch could not be installed from PyPI" > "$work/torch-skipped.txt"
+  fi
+fi
+[ -f "$work/torch-skipped.txt" ] && say "the PyTorch step is skipped: $(cat "$work/torch-skipped.txt")"
+
+say "[4/5] the PPO minibatch step, on one thread and on $cores, ours and PyTorch's ($update_reps interleaved runs each)"
 record update "learner bench-update --threads T --reps $update_inner --json (T = 1, $cores; $update_reps interleaved runs)"
+record torch "python bench/torch_step.py --threads T --reps $update_inner (T = 1, $cores)"
 for ((r = 0; r < update_reps; r++)); do
-  "$bin/learner" bench-update --threads 1 --reps "$update_inner" --json >> "$work/update.jsonl"
-  "$bin/learner" bench-update --threads "$cores" --reps "$update_inner" --json >> "$work/update-threads.jsonl"
+  for t in 1 "$cores"; do
+    if [ "$t" = 1 ]; then
+      "$bin/learner" bench-update --threads 1 --reps "$update_inner" --json >> "$work/update.jsonl"
+    else
+      "$bin/learner" bench-update --threads "$t" --reps "$update_inner" --json >> "$work/update-threads.jsonl"
+    fi
+    if [ ! -f "$work/torch-skipped.txt" ]; then
+      "$torch_python" "$root/bench/torch_step.py" --threads "$t" --reps "$update_inner" >> "$work/torch.jsonl"
+    fi
+  done
 done
 # Every model's step, the paper's baselines beside FAM-HGNN, runs interleaved.
 models="fam-hgnn hgnn rgcn fam-rgcn gcn fam-gcn gat mlp"

@@ -117,6 +117,7 @@ fn bench_sh_quick_writes_a_complete_report_with_its_plots() {
         "Zenoh, TLS with mutual authentication",
         "Zenoh, plain TCP",
         "Each model's step on one thread",
+        "The same step in PyTorch",
         "| FAM-HGNN | ",
         "| GAT | ",
         "| MLP | ",

@@ -5,8 +5,9 @@
 //! The folder holds `commands.tsv` (`key<TAB>command` per measurement, and
 //! `mode`), `env.jsonl` (`actor bench-env --json`, one line per run),
 //! `update.jsonl` (`learner bench-update --json`), `transport.json`,
-//! `collect.json` and `e2e/` (a `scripts/launch.sh` run directory, with
-//! `e2e.json`: its wall seconds and actor count).
+//! `collect.json`, `torch.jsonl` (`bench/torch_step.py`, or
+//! `torch-skipped.txt` saying why not) and `e2e/` (a `scripts/launch.sh` run
+//! directory, with `e2e.json`: its wall seconds and actor count).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -280,6 +281,7 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
             one / many.max(1e-9)
         )?;
     }
+    torch_comparison(&mut md, dir, &cmd("torch"), med("update_ms")?)?;
     // Every model's step, interleaved runs (`update-models.jsonl`).
     if let Ok(runs) = read_jsonl(&dir.join("update-models.jsonl")) {
         let mut steps: Vec<(String, Vec<f64>)> = Vec::new();
@@ -623,6 +625,67 @@ fn plot_scaling(out: &Path, curves: &BTreeMap<u64, Vec<(f64, f64)>>) -> anyhow::
     Ok(())
 }
 
+/// The same minibatch step in PyTorch (`bench/torch_step.py`, runs
+/// interleaved with ours: `torch.jsonl` and `update-threads.jsonl`), as a
+/// ratio per thread count; or why it was skipped (`torch-skipped.txt`).
+fn torch_comparison(md: &mut String, dir: &Path, command: &str, ours_one_thread: f64) -> anyhow::Result<()> {
+    if let Ok(why) = std::fs::read_to_string(dir.join("torch-skipped.txt")) {
+        writeln!(md, "The same step in PyTorch: skipped ({}).\n", why.trim())?;
+        return Ok(());
+    }
+    let Ok(runs) = read_jsonl(&dir.join("torch.jsonl")) else {
+        return Ok(());
+    };
+    let ours_threaded = read_jsonl(&dir.join("update-threads.jsonl")).unwrap_or_default();
+    let version = runs
+        .first()
+        .and_then(|r| r["version"].as_str())
+        .unwrap_or("?")
+        .to_string();
+    let mut threads: Vec<f64> = Vec::new();
+    for r in &runs {
+        let t = num(r, "threads")?;
+        if !threads.contains(&t) {
+            threads.push(t);
+        }
+    }
+    writeln!(
+        md,
+        "The same step in PyTorch {version} (`{command}`): FAM-HGNN written op by op as a PyTorch user would \
+         (a `Linear` per edge and node type, the obstacles' sum as a batched matmul), the heads, the clipped \
+         loss, backward, clipping and Adam, on the same sizes; runs interleaved with ours.\n\n\
+         | threads | ours | PyTorch | PyTorch / ours |\n|---:|---:|---:|---:|"
+    )?;
+    for t in threads {
+        let theirs: Vec<f64> = runs
+            .iter()
+            .filter(|r| num(r, "threads").is_ok_and(|x| x == t))
+            .map(|r| num(r, "step_ms"))
+            .collect::<anyhow::Result<_>>()?;
+        let ours = if t == 1.0 {
+            Some(ours_one_thread)
+        } else {
+            let v: Vec<f64> = ours_threaded
+                .iter()
+                .filter(|u| num(u, "threads").is_ok_and(|x| x == t))
+                .map(|u| num(u, "update_ms"))
+                .collect::<anyhow::Result<_>>()?;
+            (!v.is_empty()).then(|| median(&v))
+        };
+        let theirs = median(&theirs);
+        match ours {
+            Some(ours) => writeln!(
+                md,
+                "| {t} | {ours:.2} ms | {theirs:.2} ms | {:.1}x |",
+                theirs / ours.max(1e-9)
+            )?,
+            None => writeln!(md, "| {t} | - | {theirs:.2} ms | - |")?,
+        }
+    }
+    writeln!(md)?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -633,5 +696,42 @@ mod tests {
         assert_eq!(thousands(999.0), "999");
         assert_eq!(thousands(-1000.0), "-1,000");
         assert_eq!(thousands(f64::NAN), "n/a");
+    }
+
+    #[test]
+    fn the_pytorch_step_is_a_ratio_per_thread_count_or_says_why_it_is_missing() {
+        let dir = std::env::temp_dir().join(format!("bench-torch-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let line =
+            |t: u32, ms: f64| format!("{{\"version\": \"2.0\", \"threads\": {t}, \"step_ms\": {ms}}}\n");
+        let torch = [
+            line(1, 30.0),
+            line(2, 20.0),
+            line(1, 34.0),
+            line(2, 22.0),
+            line(1, 32.0),
+            line(2, 21.0),
+        ];
+        std::fs::write(dir.join("torch.jsonl"), torch.concat()).unwrap();
+        std::fs::write(
+            dir.join("update-threads.jsonl"),
+            "{\"threads\": 2, \"update_ms\": 4.0}\n{\"threads\": 2, \"update_ms\": 5.0}\n",
+        )
+        .unwrap();
+        let mut md = String::new();
+        torch_comparison(&mut md, &dir, "torch_step.py", 8.0).unwrap();
+        assert!(md.contains("PyTorch 2.0"), "{md}");
+        // Medians: PyTorch 32 and 21 ms against ours 8 and 4.5.
+        assert!(md.contains("| 1 | 8.00 ms | 32.00 ms | 4.0x |"), "{md}");
+        assert!(md.contains("| 2 | 4.50 ms | 21.00 ms | 4.7x |"), "{md}");
+
+        std::fs::write(dir.join("torch-skipped.txt"), "no python3 on this machine\n").unwrap();
+        let mut md = String::new();
+        torch_comparison(&mut md, &dir, "torch_step.py", 8.0).unwrap();
+        assert_eq!(
+            md,
+            "The same step in PyTorch: skipped (no python3 on this machine).\n\n"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
