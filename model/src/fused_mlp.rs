@@ -15,7 +15,7 @@ use std::sync::{Arc, Mutex};
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
-use crate::ops::{add_to_rows, f32_slice, sum_rows_into, tanh_approx};
+use crate::ops::{add_to_rows, f32_slice, sum_rows_into, tanh_approx, with_f32};
 
 /// `input -> hidden (tanh) -> ... -> output (linear)`, its parameters as one
 /// flat vector `[W_0, b_0, W_1, b_1, ...]`, each `W_l` `[out_l, in_l]` row-major.
@@ -71,13 +71,8 @@ impl FusedMlp {
         for (l, (inp, out, at)) in self.layers().enumerate() {
             let input = outputs.last().map_or(x, Vec::as_slice);
             let (w, b) = (&p[at..at + out * inp], &p[at + out * inp..at + out * inp + out]);
-            let mut y = vec![0.0f32; rows * out];
             // y = x W^T: W^T is W read column-major.
-            matmul(
-                &mut y,
-                Mat::row_major(input, rows, inp),
-                Mat::col_major(w, inp, out),
-            );
+            let mut y = matmul_new(Mat::row_major(input, rows, inp), Mat::col_major(w, inp, out));
             add_bias_then_tanh(&mut y, b, l < last);
             outputs.push(y);
         }
@@ -144,11 +139,36 @@ impl<'a> Mat<'a> {
     }
 }
 
+/// `a b` as a new row-major matrix, written by gemm into fresh memory: a
+/// zeroed buffer would be one more pass over it (gemm overwrites, never
+/// reads, the destination).
+fn matmul_new(a: Mat, b: Mat) -> Vec<f32> {
+    let len = a.rows * b.cols;
+    let mut dst = Vec::with_capacity(len);
+    // SAFETY: `matmul_into` writes all `len` values (or fills them where the
+    // inner size is zero) and reads none, so they are initialised when the
+    // length covers them.
+    unsafe {
+        matmul_into(dst.as_mut_ptr(), len, a, b);
+        dst.set_len(len);
+    }
+    dst
+}
+
 /// `dst = a b` for a row-major `dst`, one thread (the caller's).
 fn matmul(dst: &mut [f32], a: Mat, b: Mat) {
+    // SAFETY: `dst` is valid for writes of its length.
+    unsafe { matmul_into(dst.as_mut_ptr(), dst.len(), a, b) }
+}
+
+/// `dst = a b`, `dst` row-major with room for `len` values.
+///
+/// # Safety
+/// `dst` must be valid for writes of `len` values; it is written, not read.
+unsafe fn matmul_into(dst: *mut f32, len: usize, a: Mat, b: Mat) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
     assert_eq!(b.rows, k, "matmul: inner sizes differ");
-    assert_eq!(dst.len(), m * n, "matmul: destination size");
+    assert_eq!(len, m * n, "matmul: destination size");
     for v in [a, b] {
         if v.rows > 0 && v.cols > 0 {
             let last = (v.rows - 1) * v.row_stride + (v.cols - 1) * v.col_stride;
@@ -159,18 +179,21 @@ fn matmul(dst: &mut [f32], a: Mat, b: Mat) {
         return;
     }
     if k == 0 {
-        dst.fill(0.0);
+        // SAFETY: the caller's `len` values are writable.
+        unsafe { std::slice::from_raw_parts_mut(dst.cast::<std::mem::MaybeUninit<f32>>(), len) }
+            .fill(std::mem::MaybeUninit::new(0.0));
         return;
     }
     // SAFETY: every index gemm reads, `r * row_stride + c * col_stride` for
     // `r < rows, c < cols`, lies in its slice (checked above), and the
-    // destination holds exactly `m * n` values with strides (n, 1).
+    // destination holds exactly `m * n` values with strides (n, 1), which
+    // gemm writes without reading them (`read_dst` false).
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst,
             1,
             n as isize,
             false,
@@ -229,12 +252,27 @@ impl CustomOp2 for FusedMlp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (rows, _) = x.dims2()?;
-        let xv = x.flatten_all()?.to_vec1::<f32>()?;
-        let p = params.to_vec1::<f32>()?;
+        let name = self.name();
+        with_f32(x, name, |xv| {
+            with_f32(params, name, |p| self.backward(xv, p, rows, grad))
+        })
+    }
+}
+
+impl FusedMlp {
+    /// The gradients of the input `xv` and of the parameters `p` from the
+    /// output's `grad`.
+    fn backward(
+        &self,
+        xv: &[f32],
+        p: &[f32],
+        rows: usize,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let hidden = match self.cache.lock().expect("the cache lock").take() {
             Some(h) if h.len() + 2 == self.sizes.len() => h,
             _ => {
-                let mut all = self.forward(&xv, &p, rows);
+                let mut all = self.forward(xv, p, rows);
                 all.pop();
                 all
             }
@@ -245,7 +283,7 @@ impl CustomOp2 for FusedMlp {
         let mut dy = grad.flatten_all()?.to_vec1::<f32>()?;
         let mut dx = Vec::new();
         for (l, &(inp, out, at)) in layers.iter().enumerate().rev() {
-            let input = if l == 0 { &xv } else { &hidden[l - 1] };
+            let input = if l == 0 { xv } else { &hidden[l - 1] };
             let w = &p[at..at + out * inp];
             let (dw, rest) = dp[at..].split_at_mut(out * inp);
             // dW = dy^T x; db = the column sums of dy; dx = dy W.
@@ -255,12 +293,7 @@ impl CustomOp2 for FusedMlp {
                 Mat::row_major(input, rows, inp),
             );
             sum_rows_into(&mut rest[..out], &dy);
-            dx = vec![0.0f32; rows * inp];
-            matmul(
-                &mut dx,
-                Mat::row_major(&dy, rows, out),
-                Mat::row_major(w, out, inp),
-            );
+            dx = matmul_new(Mat::row_major(&dy, rows, out), Mat::row_major(w, out, inp));
             if l > 0 {
                 // Through the tanh of the layer below: 1 - y^2.
                 for (d, &y) in dx.iter_mut().zip(&hidden[l - 1]) {
@@ -269,9 +302,10 @@ impl CustomOp2 for FusedMlp {
                 dy = std::mem::take(&mut dx);
             }
         }
+        let dev = grad.device();
         Ok((
-            Some(Tensor::from_vec(dx, (rows, self.sizes[0]), x.device())?),
-            Some(Tensor::from_vec(dp, p.len(), params.device())?),
+            Some(Tensor::from_vec(dx, (rows, self.sizes[0]), dev)?),
+            Some(Tensor::from_vec(dp, p.len(), dev)?),
         ))
     }
 }

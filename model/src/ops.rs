@@ -29,6 +29,16 @@ pub(crate) fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) 
     }
 }
 
+/// `f` of a tensor's contiguous f32 data, read in place: in a backward,
+/// where `to_vec1` would copy the whole input first.
+pub(crate) fn with_f32<R>(t: &Tensor, op: &str, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        candle_core::Storage::Cpu(cpu) => f(f32_slice(cpu, layout, op)?),
+        _ => candle_core::bail!("{op}: only the CPU is supported"),
+    }
+}
+
 fn dims3(layout: &Layout, op: &str) -> Result<(usize, usize, usize)> {
     match layout.shape().dims() {
         &[a, b, c] => Ok((a, b, c)),
