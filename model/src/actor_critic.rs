@@ -9,7 +9,7 @@ use shm_types::ACTION_DIM;
 use crate::batch::GraphBatch;
 use crate::config::{ActionSquash, ModelConfig};
 use crate::encoder::Encoder;
-use crate::fam_hgnn::Dense;
+use crate::fam_hgnn::{Dense, Pass};
 use crate::fused_mlp::FusedMlp;
 use crate::obs_norm::{ObsNorm, RunningStats};
 use crate::ops;
@@ -96,7 +96,13 @@ impl ActorCritic {
 
     /// Action means and values of a batch.
     pub fn forward(&self, batch: &GraphBatch) -> Result<PolicyOutput> {
-        self.heads(&self.encode(batch)?)
+        self.forward_pass(batch, Pass::Train)
+    }
+
+    /// [`ActorCritic::forward`] for a [`Pass`]: an actor's takes the
+    /// parameters as plain values, the same numbers without the graph.
+    fn forward_pass(&self, batch: &GraphBatch, pass: Pass) -> Result<PolicyOutput> {
+        self.heads_pass(&self.encode(batch, pass)?, pass)
     }
 
     /// Sets the input normalisation from `stats` (where the model has one).
@@ -116,10 +122,10 @@ impl ActorCritic {
 
     /// The encoder's output for a batch, its input normalised first where
     /// the model normalises.
-    fn encode(&self, batch: &GraphBatch) -> Result<Tensor> {
+    fn encode(&self, batch: &GraphBatch, pass: Pass) -> Result<Tensor> {
         match &self.obs_norm {
-            Some(norm) => self.encoder.forward(&norm.apply(batch)?),
-            None => self.encoder.forward(batch),
+            Some(norm) => self.encoder.forward(&norm.apply(batch)?, pass),
+            None => self.encoder.forward(batch, pass),
         }
     }
 
@@ -131,15 +137,19 @@ impl ActorCritic {
         }
         let features = batches
             .iter()
-            .map(|b| self.encode(b))
+            .map(|b| self.encode(b, Pass::Train))
             .collect::<Result<Vec<_>>>()?;
         self.heads(&Tensor::cat(&features, 0)?)
     }
 
     /// The policy and value heads on the encoder's output (the fused op).
     pub fn heads(&self, features: &Tensor) -> Result<PolicyOutput> {
-        let mean = self.policy_head.forward(features)?;
-        let value = self.value_head.forward(features)?.squeeze(D::Minus1)?;
+        self.heads_pass(features, Pass::Train)
+    }
+
+    fn heads_pass(&self, features: &Tensor, pass: Pass) -> Result<PolicyOutput> {
+        let mean = self.policy_head.forward(features, pass)?;
+        let value = self.value_head.forward(features, pass)?.squeeze(D::Minus1)?;
         Ok(PolicyOutput { mean, value })
     }
 
@@ -220,8 +230,8 @@ impl Head {
     }
 
     /// The fused op ([`crate::fused_mlp`]).
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fused.apply(x, &Dense::flat(&self.layers)?)
+    fn forward(&self, x: &Tensor, pass: Pass) -> Result<Tensor> {
+        self.fused.apply(x, &Dense::flat(&self.layers, pass)?)
     }
 
     /// Op by op, each layer a `candle_nn::Linear`.
@@ -266,7 +276,7 @@ impl ActorCritic {
 
     /// Means and values of a batch as plain numbers.
     pub fn act(&self, batch: &GraphBatch) -> Result<(Vec<[f32; ACTION_DIM]>, Vec<f32>)> {
-        let out = self.forward(batch)?;
+        let out = self.forward_pass(batch, Pass::Act)?;
         let means = out
             .mean
             .to_vec2::<f32>()?

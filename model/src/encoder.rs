@@ -7,7 +7,7 @@ use shm_types::NODE_FEATURES;
 
 use crate::batch::GraphBatch;
 use crate::config::{ModelConfig, ModelKind, Readout};
-use crate::fam_hgnn::{Dense, FamHgnn};
+use crate::fam_hgnn::{Dense, FamHgnn, Pass};
 use crate::gat::Gat;
 use crate::gcn::Gcn;
 use crate::ops;
@@ -63,11 +63,11 @@ impl Encoder {
     }
 
     /// The heads' input for a batch, `[B, out_dim]`.
-    pub fn forward(&self, batch: &GraphBatch) -> Result<Tensor> {
+    pub fn forward(&self, batch: &GraphBatch, pass: Pass) -> Result<Tensor> {
         let (eq19, f) = match &self.network {
-            Network::Typed(g) => (g.forward(batch)?, g.readout_dim() / 5),
-            Network::Gcn(g) => (g.forward(batch)?, g.out()),
-            Network::Gat(g) => (g.forward(batch)?, g.out()),
+            Network::Typed(g) => (g.forward(batch, pass)?, g.readout_dim() / 5),
+            Network::Gcn(g) => (g.forward(batch, pass)?, g.out()),
+            Network::Gat(g) => (g.forward(batch, pass)?, g.out()),
             Network::Mlp(m) => return m.forward(batch),
         };
         select(&eq19, f, self.readout)

@@ -83,8 +83,12 @@ impl Dense {
 
     /// The layers' parameters as one flat tensor `[W_0, b_0, W_1, b_1, ...]`
     /// (each weight row-major): what the fused ops take, with the gradient
-    /// flowing back to every layer's tensors.
-    pub fn flat<'a>(layers: impl IntoIterator<Item = &'a Dense>) -> Result<Tensor> {
+    /// flowing back to every layer's tensors in [`Pass::Train`], as plain
+    /// values in [`Pass::Act`].
+    pub fn flat<'a>(layers: impl IntoIterator<Item = &'a Dense>, pass: Pass) -> Result<Tensor> {
+        if pass == Pass::Act {
+            return ops::concat_values(layers.into_iter().flat_map(|l| [&l.w, &l.b]));
+        }
         let mut parts = Vec::new();
         for layer in layers {
             parts.push(layer.w.flatten_all()?);
@@ -92,6 +96,17 @@ impl Dense {
         }
         Tensor::cat(&parts, 0)
     }
+}
+
+/// What a forward pass is for: a training step's, whose gradient flows back
+/// to every parameter, or an actor's, which needs none and so takes the
+/// parameters as plain values (the same numbers, the same kernels).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pass {
+    /// With the gradient.
+    Train,
+    /// Without it.
+    Act,
 }
 
 /// One heterogeneous graph layer: a message weight per edge type, a
@@ -311,12 +326,13 @@ impl FamHgnn {
 
     /// Embedding and readout: the fused op ([`crate::fused`]), one pass
     /// over the batch with a hand-written backward.
-    pub fn forward(&self, batch: &GraphBatch) -> Result<Tensor> {
+    pub fn forward(&self, batch: &GraphBatch, pass: Pass) -> Result<Tensor> {
         let attention = self.edge_weights(batch)?;
         let params = Dense::flat(
             self.layers
                 .iter()
                 .flat_map(|layer| layer.msg.iter().chain(&layer.self_loop)),
+            pass,
         )?;
         self.fused.apply(&params, &batch.nodes, &attention)
     }

@@ -16,6 +16,7 @@ use wide::f32x8 as V;
 
 use crate::batch::GraphBatch;
 use crate::config::{Activation, ModelConfig};
+use crate::fam_hgnn::Pass;
 use crate::lanes::{load_vectors, store_vectors, LANES};
 use crate::ops;
 use crate::params::{xavier_uniform, ParamSet};
@@ -91,18 +92,26 @@ impl Gat {
     /// The layers and the Eq. 19 readout, `[B, 5F]`: the fused op
     /// ([`crate::fused_gat`]), one pass over the batch with a hand-written
     /// backward.
-    pub fn forward(&self, batch: &GraphBatch) -> Result<Tensor> {
-        let mut parts = Vec::new();
-        for l in &self.layers {
-            parts.extend([
-                l.w.flatten_all()?,
-                l.a_src.flatten_all()?,
-                l.a_dst.flatten_all()?,
-                l.bias.clone(),
-            ]);
-        }
-        self.fused
-            .apply(&Tensor::cat(&parts, 0)?, &batch.nodes, &batch.attention)
+    pub fn forward(&self, batch: &GraphBatch, pass: Pass) -> Result<Tensor> {
+        let params = if pass == Pass::Act {
+            ops::concat_values(
+                self.layers
+                    .iter()
+                    .flat_map(|l| [&l.w, &l.a_src, &l.a_dst, &l.bias]),
+            )?
+        } else {
+            let mut parts = Vec::new();
+            for l in &self.layers {
+                parts.extend([
+                    l.w.flatten_all()?,
+                    l.a_src.flatten_all()?,
+                    l.a_dst.flatten_all()?,
+                    l.bias.clone(),
+                ]);
+            }
+            Tensor::cat(&parts, 0)?
+        };
+        self.fused.apply(&params, &batch.nodes, &batch.attention)
     }
 
     /// The same op by op in candle (its attention as [`GatAttention`]): the

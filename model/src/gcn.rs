@@ -14,7 +14,7 @@ use shm_types::NODE_FEATURES;
 
 use crate::batch::GraphBatch;
 use crate::config::{Activation, ModelConfig, ModelKind};
-use crate::fam_hgnn::Dense;
+use crate::fam_hgnn::{Dense, Pass};
 use crate::fused_gcn::FusedGcn;
 use crate::ops;
 use crate::params::ParamSet;
@@ -54,9 +54,9 @@ impl Gcn {
     /// The layers and the Eq. 19 readout, `[B, 5F]`: the fused op
     /// ([`crate::fused_gcn`]), one pass over the batch with a hand-written
     /// backward.
-    pub fn forward(&self, batch: &GraphBatch) -> Result<Tensor> {
+    pub fn forward(&self, batch: &GraphBatch, pass: Pass) -> Result<Tensor> {
         let adjacency = normalised_adjacency(&batch.attention, self.fam)?;
-        let params = Dense::flat(&self.layers)?;
+        let params = Dense::flat(&self.layers, pass)?;
         self.fused.apply(&params, &batch.nodes, &adjacency)
     }
 

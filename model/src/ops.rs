@@ -39,6 +39,23 @@ pub(crate) fn with_f32<R>(t: &Tensor, op: &str, f: impl FnOnce(&[f32]) -> Result
     }
 }
 
+/// The values of `tensors`, flattened and concatenated in order, as a fresh
+/// tensor outside the autograd graph: what a forward pass without a
+/// gradient (an actor's) hands a fused op, read from the parameters'
+/// storage in one copy each, where `flatten_all` and `cat` cost a few
+/// candle ops per tensor.
+pub fn concat_values<'a>(tensors: impl IntoIterator<Item = &'a Tensor>) -> Result<Tensor> {
+    let mut values = Vec::new();
+    for t in tensors {
+        with_f32(t, "concat-values", |v| {
+            values.extend_from_slice(v);
+            Ok(())
+        })?;
+    }
+    let len = values.len();
+    Tensor::from_vec(values, len, &candle_core::Device::Cpu)
+}
+
 fn dims3(layout: &Layout, op: &str) -> Result<(usize, usize, usize)> {
     match layout.shape().dims() {
         &[a, b, c] => Ok((a, b, c)),

@@ -4,6 +4,7 @@
 use candle_core::Tensor;
 
 use crate::encoder::Network;
+use crate::fam_hgnn::Pass;
 use crate::params::ParamSet;
 use crate::{ActionSquash, ActorCritic, GraphBatch, ModelConfig, ModelKind};
 
@@ -157,7 +158,7 @@ fn the_graph_network_equals_the_edge_by_edge_definition() {
             .encoder
             .typed()
             .unwrap()
-            .forward(&batch_of(&scenes))
+            .forward(&batch_of(&scenes), Pass::Train)
             .unwrap()
             .to_vec2::<f32>()
             .unwrap();
@@ -230,7 +231,7 @@ fn a_hand_computed_graph() {
         .encoder
         .typed()
         .unwrap()
-        .forward(&batch)
+        .forward(&batch, Pass::Train)
         .unwrap()
         .to_vec2::<f32>()
         .unwrap()[0]
@@ -308,7 +309,7 @@ fn hgnn_ignores_the_attention_and_fam_hgnn_does_not() {
             .encoder
             .typed()
             .unwrap()
-            .forward(&batch_of(&scenes))
+            .forward(&batch_of(&scenes), Pass::Train)
             .unwrap()
             .to_vec2::<f32>()
             .unwrap();
@@ -316,7 +317,7 @@ fn hgnn_ignores_the_attention_and_fam_hgnn_does_not() {
             .encoder
             .typed()
             .unwrap()
-            .forward(&batch_of(&flipped))
+            .forward(&batch_of(&flipped), Pass::Train)
             .unwrap()
             .to_vec2::<f32>()
             .unwrap();
@@ -500,9 +501,9 @@ fn the_fused_networks_equal_the_op_by_op_ones_in_value_and_gradient() {
             let scenes: Vec<_> = (0..11).map(|s| scene(n_obs, s + 3)).collect();
             let batch = batch_of(&scenes);
             let (fused, reference) = match &model.encoder.network {
-                Network::Typed(g) => (g.forward(&batch), g.forward_unfused(&batch)),
-                Network::Gcn(g) => (g.forward(&batch), g.forward_unfused(&batch)),
-                Network::Gat(g) => (g.forward(&batch), g.forward_unfused(&batch)),
+                Network::Typed(g) => (g.forward(&batch, Pass::Train), g.forward_unfused(&batch)),
+                Network::Gcn(g) => (g.forward(&batch, Pass::Train), g.forward_unfused(&batch)),
+                Network::Gat(g) => (g.forward(&batch, Pass::Train), g.forward_unfused(&batch)),
                 _ => unreachable!("a fused network"),
             };
             let (fused, reference) = (fused.unwrap(), reference.unwrap());
@@ -561,6 +562,51 @@ fn the_fused_networks_equal_the_op_by_op_ones_in_value_and_gradient() {
 
 /// A model of `kind` with every parameter nudged off its initial value (so
 /// that zero biases do not hide a term).
+/// An actor's forward pass (`act`, the parameters as plain values) gives
+/// the training pass's numbers bit for bit, for every network, with and
+/// without the input's normalisation, and follows the weights when they
+/// change.
+#[test]
+fn acting_gives_the_training_pass_s_numbers_exactly() {
+    let kinds = [
+        ModelKind::FamHgnn,
+        ModelKind::Hgnn,
+        ModelKind::Rgcn,
+        ModelKind::FamRgcn,
+        ModelKind::Gcn,
+        ModelKind::FamGcn,
+        ModelKind::Gat,
+        ModelKind::Mlp,
+    ];
+    for kind in kinds {
+        for normalize in [false, true] {
+            let model = nudged(kind, |c| {
+                c.normalize_observations = normalize;
+                c.mlp_obstacles = 4;
+            });
+            let batch = batch_of(&(0..11).map(|s| scene(4, s)).collect::<Vec<_>>());
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            let check = |model: &ActorCritic| {
+                let out = model.forward(&batch).unwrap();
+                let (means, values) = model.act(&batch).unwrap();
+                let trained: Vec<f32> = out.mean.flatten_all().unwrap().to_vec1().unwrap();
+                let acted: Vec<f32> = means.iter().flatten().copied().collect();
+                assert_eq!(bits(&acted), bits(&trained), "{kind:?}: means");
+                assert_eq!(
+                    bits(&values),
+                    bits(&out.value.to_vec1::<f32>().unwrap()),
+                    "{kind:?}: values"
+                );
+                acted
+            };
+            let before = check(&model);
+            let flat: Vec<f32> = model.params.to_flat().unwrap().iter().map(|w| w * 1.1).collect();
+            model.params.set_flat(&flat).unwrap();
+            assert_ne!(check(&model), before, "{kind:?}: the weights changed");
+        }
+    }
+}
+
 fn nudged(kind: ModelKind, extra: impl FnOnce(&mut ModelConfig)) -> ActorCritic {
     let mut cfg = ModelConfig {
         kind,
@@ -643,7 +689,7 @@ fn rgcn_and_fam_rgcn_equal_their_edge_by_edge_definitions() {
                 .iter()
                 .map(|sc| reference_readout(&reference_rgcn(&model.params, &[10, 8], sc, fam)))
                 .collect();
-            let got = model.encoder.forward(&batch_of(&scenes)).unwrap();
+            let got = model.encoder.forward(&batch_of(&scenes), Pass::Train).unwrap();
             assert_close(&got, &want, &format!("{kind:?}, {n_obs} obstacles"));
         }
     }
@@ -697,7 +743,7 @@ fn gcn_and_fam_gcn_equal_their_node_by_node_definitions() {
                 .iter()
                 .map(|sc| reference_readout(&reference_gcn(&model.params, &[10, 8], sc, fam)))
                 .collect();
-            let got = model.encoder.forward(&batch_of(&scenes)).unwrap();
+            let got = model.encoder.forward(&batch_of(&scenes), Pass::Train).unwrap();
             assert_close(&got, &want, &format!("{kind:?}, {n_obs} obstacles"));
         }
     }
@@ -767,7 +813,7 @@ fn gat_equals_its_head_by_head_definition() {
             .iter()
             .map(|(nodes, _)| reference_readout(&reference_gat(&model.params, &[10, 8], 3, nodes)))
             .collect();
-        let got = model.encoder.forward(&batch_of(&scenes)).unwrap();
+        let got = model.encoder.forward(&batch_of(&scenes), Pass::Train).unwrap();
         assert_close(&got, &want, &format!("GAT, {n_obs} obstacles"));
     }
 }
@@ -793,11 +839,11 @@ fn the_mlp_baseline_is_a_tanh_network_of_the_flat_features_and_refuses_other_siz
             x
         })
         .collect();
-    let got = model.encoder.forward(&batch_of(&scenes)).unwrap();
+    let got = model.encoder.forward(&batch_of(&scenes), Pass::Train).unwrap();
     assert_close(&got, &want, "MLP");
     let err = model
         .encoder
-        .forward(&batch_of(&[scene(4, 1)]))
+        .forward(&batch_of(&[scene(4, 1)]), Pass::Train)
         .unwrap_err()
         .to_string();
     assert!(err.contains("exactly 3 obstacles"), "{err}");
@@ -808,7 +854,7 @@ fn each_readout_keeps_its_blocks_of_eq19() {
     let scenes: Vec<_> = (0..2).map(|s| scene(4, s + 5)).collect();
     let full = nudged(ModelKind::FamHgnn, |_| {})
         .encoder
-        .forward(&batch_of(&scenes))
+        .forward(&batch_of(&scenes), Pass::Train)
         .unwrap()
         .to_vec2::<f32>()
         .unwrap();
@@ -820,7 +866,7 @@ fn each_readout_keeps_its_blocks_of_eq19() {
     ] {
         let model = nudged(ModelKind::FamHgnn, |c| c.readout = readout);
         assert_eq!(model.encoder.out_dim(), width);
-        let got = model.encoder.forward(&batch_of(&scenes)).unwrap();
+        let got = model.encoder.forward(&batch_of(&scenes), Pass::Train).unwrap();
         let want: Vec<Vec<f64>> = full
             .iter()
             .map(|r| r[from..from + width].iter().map(|&x| x as f64).collect())
