@@ -568,17 +568,7 @@ fn the_fused_networks_equal_the_op_by_op_ones_in_value_and_gradient() {
 /// change.
 #[test]
 fn acting_gives_the_training_pass_s_numbers_exactly() {
-    let kinds = [
-        ModelKind::FamHgnn,
-        ModelKind::Hgnn,
-        ModelKind::Rgcn,
-        ModelKind::FamRgcn,
-        ModelKind::Gcn,
-        ModelKind::FamGcn,
-        ModelKind::Gat,
-        ModelKind::Mlp,
-    ];
-    for kind in kinds {
+    for kind in ModelKind::ALL {
         for normalize in [false, true] {
             let model = nudged(kind, |c| {
                 c.normalize_observations = normalize;
