@@ -67,6 +67,10 @@ enum Command {
         /// `trained`, the weights the actors collected with.
         #[arg(long, value_enum, default_value = "evaluated")]
         weights: Weights,
+        /// Threads the episodes run on (default: one per core); the rows are
+        /// the same for every count.
+        #[arg(long)]
+        threads: Option<usize>,
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
@@ -234,8 +238,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             mode,
             weights,
+            threads,
             json,
         } => {
+            let threads = match threads {
+                Some(0) => bail!("--threads must be at least 1"),
+                Some(t) => t,
+                None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            };
             if weights == Weights::Trained && policy == "apf" {
                 bail!("--weights trained needs a trained policy, not APF");
             }
@@ -275,7 +285,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let mut rows = Vec::new();
             let mut failure = None;
             for &n in &obstacles {
-                match evaluate(&config, policy.as_mut(), &[n], episodes, seed, || bar.inc(1)) {
+                match evaluate(&config, policy.as_mut(), &[n], episodes, seed, threads, || {
+                    bar.inc(1)
+                }) {
                     Ok(row) => rows.extend(row),
                     Err(e) => {
                         failure = Some(e.context(format!("evaluating at {n} obstacles")));

@@ -72,6 +72,10 @@ impl Apf {
 }
 
 impl Policy for Apf {
+    fn fork(&self) -> Option<Box<dyn Policy + Send>> {
+        Some(Box::new(self.clone()))
+    }
+
     fn name(&self) -> String {
         "apf".into()
     }

@@ -22,6 +22,12 @@ pub trait Policy {
         let _ = seed;
     }
 
+    /// A copy that acts as this one does, for another thread of an
+    /// evaluation (`None`: the policy evaluates on one thread).
+    fn fork(&self) -> Option<Box<dyn Policy + Send>> {
+        None
+    }
+
     /// Fails unless the policy can act in scenes of `obstacles` obstacles
     /// (the MLP baseline takes one count only).
     fn check_obstacles(&self, obstacles: usize) -> anyhow::Result<()> {

@@ -138,6 +138,17 @@ impl Policy for NetworkPolicy {
         Ok(self.model.config().squash.apply(sample))
     }
 
+    fn fork(&self) -> Option<Box<dyn Policy + Send>> {
+        Some(Box::new(NetworkPolicy {
+            model: self.model.clone(),
+            name: self.name.clone(),
+            nodes: Vec::new(),
+            attention: Vec::new(),
+            mode: self.mode,
+            rng: self.rng.clone(),
+        }))
+    }
+
     fn begin_episode(&mut self, seed: u64) {
         self.rng = Pcg64Mcg::seed_from_u64(model::seed::derive(seed, &[0x5A3]));
     }

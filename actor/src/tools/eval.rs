@@ -1,12 +1,14 @@
 //! Evaluation over obstacle counts: the size-transfer table of SPEC section 9.
 
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
 use serde::Serialize;
 
 use crate::policy::Policy;
 use crate::world::fam::Fam;
 use crate::world::observation::GraphObservation;
 use crate::world::{EndCause, World};
-use model::config::Config;
+use model::config::{Config, WorldConfig};
 use model::seed;
 
 /// How one episode ended.
@@ -127,39 +129,114 @@ pub fn run_episode(
 
 /// Evaluates `policy` for `episodes` episodes at each obstacle count,
 /// calling `progress` after each episode.
+///
+/// The episodes run on `threads` threads, each with a world and a
+/// [`Policy::fork`] of its own, where the policy forks (else on this thread
+/// alone). An episode depends on its seed alone, so the rows are the same
+/// for every thread count.
 pub fn evaluate(
     config: &Config,
     policy: &mut dyn Policy,
     obstacle_counts: &[usize],
     episodes: usize,
     base_seed: u64,
-    mut progress: impl FnMut(),
+    threads: usize,
+    progress: impl Fn() + Sync,
 ) -> anyhow::Result<Vec<EvalRow>> {
     let fam = Fam::new(&config.fam);
-    let mut rows = Vec::with_capacity(obstacle_counts.len());
     for &n in obstacle_counts {
         policy.check_obstacles(n)?;
     }
+    let threads = threads.clamp(1, episodes.max(1));
+    let mut forks = match threads {
+        1 => None,
+        _ => (0..threads).map(|_| policy.fork()).collect::<Option<Vec<_>>>(),
+    };
+    let mut rows = Vec::with_capacity(obstacle_counts.len());
     for &n in obstacle_counts {
         let mut world_cfg = config.world.clone();
         world_cfg.obstacles = n;
-        let mut world = World::new(&world_cfg, &config.reward)?;
-        let outcomes: Vec<EpisodeOutcome> = (0..episodes)
-            .map(|e| {
-                let outcome = run_episode(&mut world, &fam, policy, episode_seed(base_seed, n, e), |_, _| {});
-                progress();
-                outcome
-            })
-            .collect::<anyhow::Result<_>>()?;
+        let outcomes = match forks.as_mut() {
+            None => {
+                let mut world = World::new(&world_cfg, &config.reward)?;
+                (0..episodes)
+                    .map(|e| {
+                        let outcome =
+                            run_episode(&mut world, &fam, policy, episode_seed(base_seed, n, e), |_, _| {});
+                        progress();
+                        outcome
+                    })
+                    .collect::<anyhow::Result<Vec<_>>>()?
+            }
+            Some(forks) => {
+                run_in_parallel(&world_cfg, config, &fam, forks, n, episodes, base_seed, &progress)?
+            }
+        };
         rows.push(EvalRow::from_outcomes(n, &outcomes));
     }
     Ok(rows)
+}
+
+/// The episodes of one obstacle count over one thread per policy: each
+/// thread takes the next episode index until none is left; the outcomes
+/// come back in episode order.
+#[allow(clippy::too_many_arguments)]
+fn run_in_parallel(
+    world_cfg: &WorldConfig,
+    config: &Config,
+    fam: &Fam,
+    policies: &mut [Box<dyn Policy + Send>],
+    obstacles: usize,
+    episodes: usize,
+    base_seed: u64,
+    progress: &(impl Fn() + Sync),
+) -> anyhow::Result<Vec<EpisodeOutcome>> {
+    let next = AtomicUsize::new(0);
+    let failed = AtomicBool::new(false);
+    let parts: Vec<anyhow::Result<Vec<(usize, EpisodeOutcome)>>> = std::thread::scope(|scope| {
+        let workers: Vec<_> = policies
+            .iter_mut()
+            .map(|policy| {
+                let (next, failed) = (&next, &failed);
+                scope.spawn(move || -> anyhow::Result<Vec<(usize, EpisodeOutcome)>> {
+                    let mut world = World::new(world_cfg, &config.reward)?;
+                    let mut done = Vec::new();
+                    loop {
+                        let e = next.fetch_add(1, Ordering::Relaxed);
+                        if e >= episodes || failed.load(Ordering::Relaxed) {
+                            return Ok(done);
+                        }
+                        let seed = episode_seed(base_seed, obstacles, e);
+                        match run_episode(&mut world, fam, policy.as_mut(), seed, |_, _| {}) {
+                            Ok(outcome) => done.push((e, outcome)),
+                            Err(err) => {
+                                failed.store(true, Ordering::Relaxed);
+                                return Err(err.context(format!("episode {e}")));
+                            }
+                        }
+                        progress();
+                    }
+                })
+            })
+            .collect();
+        workers
+            .into_iter()
+            .map(|w| w.join().expect("an evaluation thread panicked"))
+            .collect()
+    });
+    let mut outcomes = Vec::with_capacity(episodes);
+    for part in parts {
+        outcomes.extend(part?);
+    }
+    outcomes.sort_by_key(|(e, _)| *e);
+    Ok(outcomes.into_iter().map(|(_, o)| o).collect())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::policy::apf::Apf;
+    use crate::policy::network::{ActionMode, NetworkPolicy};
 
     #[test]
     fn the_wilson_interval_matches_hand_values() {
@@ -182,14 +259,33 @@ mod tests {
     fn the_end_rates_partition_the_episodes() {
         let c = Config::default();
         let mut apf = Apf::new(&c.apf, &c.world);
-        let rows = evaluate(&c, &mut apf, &[3, 9], 10, 11, || {}).unwrap();
+        let rows = evaluate(&c, &mut apf, &[3, 9], 10, 11, 1, || {}).unwrap();
         for r in &rows {
             assert_eq!(r.episodes, 10);
             assert!((r.reached_rate + r.timeout_rate + r.out_of_map_rate - 1.0).abs() < 1e-12);
             assert!(r.success_rate <= r.reached_rate);
             assert!(r.success_rate + r.collision_rate >= r.reached_rate - 1e-12);
         }
-        assert_eq!(rows, evaluate(&c, &mut apf, &[3, 9], 10, 11, || {}).unwrap());
+        assert_eq!(rows, evaluate(&c, &mut apf, &[3, 9], 10, 11, 1, || {}).unwrap());
+    }
+
+    #[test]
+    fn every_thread_count_gives_the_same_rows() {
+        let c = Config::default();
+        let mut apf = Apf::new(&c.apf, &c.world);
+        let one = evaluate(&c, &mut apf, &[3, 9], 7, 5, 1, || {}).unwrap();
+        assert_eq!(one, evaluate(&c, &mut apf, &[3, 9], 7, 5, 3, || {}).unwrap());
+        // A sampling network: its noise follows the episode, not the thread.
+        let model = model::ActorCritic::new(&c.model).unwrap();
+        let mut net = NetworkPolicy::from_model(model, "untrained".into()).with_mode(ActionMode::Sample);
+        let one = evaluate(&c, &mut net, &[5], 6, 2, 1, || {}).unwrap();
+        let steps = std::sync::atomic::AtomicUsize::new(0);
+        let four = evaluate(&c, &mut net, &[5], 6, 2, 4, || {
+            steps.fetch_add(1, Ordering::Relaxed);
+        })
+        .unwrap();
+        assert_eq!(one, four);
+        assert_eq!(steps.into_inner(), 6, "progress once an episode");
     }
 
     #[test]

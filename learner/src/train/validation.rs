@@ -128,6 +128,9 @@ impl Validator {
             &[v.obstacles],
             v.episodes,
             v.scene_seed,
+            // The actors wait while the learner validates: every gradient
+            // thread's core is free.
+            self.config.ppo.gradient_threads(),
             || {},
         )?;
         let row = rows
