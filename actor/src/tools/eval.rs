@@ -154,77 +154,88 @@ pub fn evaluate(
     };
     let mut rows = Vec::with_capacity(obstacle_counts.len());
     for &n in obstacle_counts {
-        let mut world_cfg = config.world.clone();
-        world_cfg.obstacles = n;
-        let outcomes = match forks.as_mut() {
-            None => {
-                let mut world = World::new(&world_cfg, &config.reward)?;
-                (0..episodes)
-                    .map(|e| {
-                        let outcome =
-                            run_episode(&mut world, &fam, policy, episode_seed(base_seed, n, e), |_, _| {});
-                        progress();
-                        outcome
-                    })
-                    .collect::<anyhow::Result<Vec<_>>>()?
-            }
-            Some(forks) => {
-                run_in_parallel(&world_cfg, config, &fam, forks, n, episodes, base_seed, &progress)?
-            }
+        let queue = EpisodeQueue::new(config, &fam, n, episodes, base_seed);
+        let parts = match forks.as_mut() {
+            None => vec![queue.work(policy, &progress)],
+            Some(forks) => std::thread::scope(|scope| {
+                let workers: Vec<_> = forks
+                    .iter_mut()
+                    .map(|fork| scope.spawn(|| queue.work(fork.as_mut(), &progress)))
+                    .collect();
+                workers
+                    .into_iter()
+                    .map(|w| w.join().expect("an evaluation thread panicked"))
+                    .collect()
+            }),
         };
-        rows.push(EvalRow::from_outcomes(n, &outcomes));
+        rows.push(EvalRow::from_outcomes(n, &in_episode_order(parts)?));
     }
     Ok(rows)
 }
 
-/// The episodes of one obstacle count over one thread per policy: each
-/// thread takes the next episode index until none is left; the outcomes
-/// come back in episode order.
-#[allow(clippy::too_many_arguments)]
-fn run_in_parallel(
-    world_cfg: &WorldConfig,
-    config: &Config,
-    fam: &Fam,
-    policies: &mut [Box<dyn Policy + Send>],
+/// The episodes of one obstacle count, handed out by index to whichever
+/// worker asks next, so that a slow episode never idles the other threads.
+struct EpisodeQueue<'a> {
+    config: &'a Config,
+    fam: &'a Fam,
     obstacles: usize,
     episodes: usize,
     base_seed: u64,
-    progress: &(impl Fn() + Sync),
+    next: AtomicUsize,
+    /// Set by the first worker that fails, so that the others stop early.
+    failed: AtomicBool,
+}
+
+impl<'a> EpisodeQueue<'a> {
+    fn new(config: &'a Config, fam: &'a Fam, obstacles: usize, episodes: usize, base_seed: u64) -> Self {
+        Self {
+            config,
+            fam,
+            obstacles,
+            episodes,
+            base_seed,
+            next: AtomicUsize::new(0),
+            failed: AtomicBool::new(false),
+        }
+    }
+
+    /// Runs episodes under `policy` in a world of its own until none is
+    /// left; returns each with its index.
+    fn work(
+        &self,
+        policy: &mut dyn Policy,
+        progress: &(impl Fn() + Sync),
+    ) -> anyhow::Result<Vec<(usize, EpisodeOutcome)>> {
+        let world_config = WorldConfig {
+            obstacles: self.obstacles,
+            ..self.config.world.clone()
+        };
+        let mut world = World::new(&world_config, &self.config.reward)?;
+        let mut done = Vec::new();
+        loop {
+            let e = self.next.fetch_add(1, Ordering::Relaxed);
+            if e >= self.episodes || self.failed.load(Ordering::Relaxed) {
+                return Ok(done);
+            }
+            let seed = episode_seed(self.base_seed, self.obstacles, e);
+            match run_episode(&mut world, self.fam, policy, seed, |_, _| {}) {
+                Ok(outcome) => done.push((e, outcome)),
+                Err(err) => {
+                    self.failed.store(true, Ordering::Relaxed);
+                    return Err(err.context(format!("episode {e}")));
+                }
+            }
+            progress();
+        }
+    }
+}
+
+/// The workers' outcomes merged back into episode order, or the first
+/// worker's error.
+fn in_episode_order(
+    parts: Vec<anyhow::Result<Vec<(usize, EpisodeOutcome)>>>,
 ) -> anyhow::Result<Vec<EpisodeOutcome>> {
-    let next = AtomicUsize::new(0);
-    let failed = AtomicBool::new(false);
-    let parts: Vec<anyhow::Result<Vec<(usize, EpisodeOutcome)>>> = std::thread::scope(|scope| {
-        let workers: Vec<_> = policies
-            .iter_mut()
-            .map(|policy| {
-                let (next, failed) = (&next, &failed);
-                scope.spawn(move || -> anyhow::Result<Vec<(usize, EpisodeOutcome)>> {
-                    let mut world = World::new(world_cfg, &config.reward)?;
-                    let mut done = Vec::new();
-                    loop {
-                        let e = next.fetch_add(1, Ordering::Relaxed);
-                        if e >= episodes || failed.load(Ordering::Relaxed) {
-                            return Ok(done);
-                        }
-                        let seed = episode_seed(base_seed, obstacles, e);
-                        match run_episode(&mut world, fam, policy.as_mut(), seed, |_, _| {}) {
-                            Ok(outcome) => done.push((e, outcome)),
-                            Err(err) => {
-                                failed.store(true, Ordering::Relaxed);
-                                return Err(err.context(format!("episode {e}")));
-                            }
-                        }
-                        progress();
-                    }
-                })
-            })
-            .collect();
-        workers
-            .into_iter()
-            .map(|w| w.join().expect("an evaluation thread panicked"))
-            .collect()
-    });
-    let mut outcomes = Vec::with_capacity(episodes);
+    let mut outcomes = Vec::new();
     for part in parts {
         outcomes.extend(part?);
     }
