@@ -5,7 +5,9 @@
 //! (0.6 m) of the target, where approaching the target can cost more than
 //! it earns (`|c_do| = 40` against `c_d = 20` a metre); and, for the
 //! timeouts, loops: approach undone by moving away again, which the paper's
-//! `kappa = 0` pays `c_d` a metre for.
+//! `kappa = 0` pays `c_d` a metre for. For the episodes that leave the map:
+//! how close they came to the target first, and whether they left by the
+//! edge behind it (overshooting it).
 //!
 //! `cargo run --release -p actor --example failure_scenes -- CHECKPOINT [OBSTACLES] [EPISODES] [SEED]`
 
@@ -34,10 +36,12 @@ fn main() -> anyhow::Result<()> {
     // Timeouts: (return, distance to the target at the end, net progress
     // towards it, approach undone: the approaching steps' sum minus the net).
     let mut timeouts: Vec<(f32, f32, f32, f32)> = Vec::new();
+    // Left the map: (closest approach to the target, left by the edge behind it).
+    let mut exits: Vec<(f32, bool)> = Vec::new();
     for e in 0..episodes {
         let mut near = None;
         let mut start_distance = None;
-        let (mut last_distance, mut approached) = (None::<f32>, 0.0f32);
+        let (mut last_distance, mut approached, mut closest) = (None::<f32>, 0.0f32, f32::INFINITY);
         let o = run_episode(
             &mut world,
             &fam,
@@ -50,6 +54,7 @@ fn main() -> anyhow::Result<()> {
                     approached += (prev - d).max(0.0);
                 }
                 last_distance = Some(d);
+                closest = closest.min(d);
                 near.get_or_insert_with(|| {
                     w.obstacles()
                         .iter()
@@ -82,6 +87,11 @@ fn main() -> anyhow::Result<()> {
             let net = start_distance.unwrap_or(d) - d;
             timeouts.push((o.episode_return, d, net, approached - net));
         }
+        if end == 3 {
+            // The target stands at `target_x`, the map's edge behind it at `map_limit`.
+            let behind = world.position().x * config.world.target_x.signum() >= config.world.map_limit;
+            exits.push((closest, behind));
+        }
         counts[end].0 += 1;
         counts[end].1 += near.unwrap_or(false) as usize;
     }
@@ -98,11 +108,20 @@ fn main() -> anyhow::Result<()> {
             100.0 * near as f64 / n.max(1) as f64
         );
     }
+    let median = |mut v: Vec<f32>| {
+        v.sort_by(f32::total_cmp);
+        v[v.len() / 2]
+    };
+    if !exits.is_empty() {
+        println!(
+            "left the map: {} of {} by the edge behind the target; median closest approach to the target first {:.2} m (reached below {:.2} m)",
+            exits.iter().filter(|e| e.1).count(),
+            exits.len(),
+            median(exits.iter().map(|e| e.0).collect()),
+            config.world.target_radius + config.world.robot_radius
+        );
+    }
     if !timeouts.is_empty() {
-        let median = |mut v: Vec<f32>| {
-            v.sort_by(f32::total_cmp);
-            v[v.len() / 2]
-        };
         let standing = config.reward.time_penalty * config.world.max_steps as f32;
         println!(
             "timeouts: median return {:.1} (standing still the whole episode: {standing:.1}), median distance to the target at the end {:.2} m, median net progress towards it {:.2} m, median approach undone by moving away {:.2} m (paid c_d (1 - kappa) = {:.0} a metre); {} of {} with a return above standing still",
