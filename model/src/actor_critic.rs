@@ -7,7 +7,7 @@ use rand_pcg::Pcg64Mcg;
 use shm_types::ACTION_DIM;
 
 use crate::batch::GraphBatch;
-use crate::config::{ActionSquash, ModelConfig};
+use crate::config::{ActionSquash, ModelConfig, NodeFrame};
 use crate::encoder::Encoder;
 use crate::fam_hgnn::{Dense, Pass};
 use crate::fused_mlp::FusedMlp;
@@ -120,9 +120,18 @@ impl ActorCritic {
         Ok(())
     }
 
-    /// The encoder's output for a batch, its input normalised first where
-    /// the model normalises.
+    /// The encoder's output for a batch, its positions in the robot's frame
+    /// first where the model reads them so, and normalised where it
+    /// normalises.
     fn encode(&self, batch: &GraphBatch, pass: Pass) -> Result<Tensor> {
+        let framed;
+        let batch = match self.config.frame {
+            NodeFrame::World => batch,
+            NodeFrame::Robot => {
+                framed = crate::frame::to_robot_frame(batch)?;
+                &framed
+            }
+        };
         match &self.obs_norm {
             Some(norm) => self.encoder.forward(&norm.apply(batch)?, pass),
             None => self.encoder.forward(batch, pass),

@@ -17,6 +17,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod encoder;
 pub mod fam_hgnn;
+pub mod frame;
 pub mod fused;
 pub mod fused_gat;
 pub mod fused_gcn;

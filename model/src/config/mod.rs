@@ -23,7 +23,7 @@ mod world;
 pub use apf::ApfConfig;
 pub use checks::check_obstacle_count;
 pub use fam::FamConfig;
-pub use model::{ActionSquash, Activation, ModelConfig, ModelKind, Readout};
+pub use model::{ActionSquash, Activation, ModelConfig, ModelKind, NodeFrame, Readout};
 pub use ppo::PpoConfig;
 pub use reward::RewardConfig;
 pub use run::RunConfig;
@@ -354,6 +354,16 @@ mod tests {
         let err = Config::from_toml(mlp_at_5).unwrap_err();
         assert!(err.to_string().contains("validation.obstacles"), "{err}");
         assert!(Config::from_toml(&format!("{mlp_at_5}[validation]\nevery = 0\n")).is_ok());
+        assert_eq!(
+            Config::default().model.frame,
+            NodeFrame::World,
+            "the SPEC's world frame"
+        );
+        let robot = Config::from_toml("[model]\nframe = \"robot\"\n").unwrap();
+        assert_eq!(robot.model.frame, NodeFrame::Robot);
+        let both = "[model]\nframe = \"robot\"\nnormalize_observations = true\n";
+        let err = Config::from_toml(both).unwrap_err();
+        assert!(err.to_string().contains("model.frame"), "{err}");
     }
 
     #[test]

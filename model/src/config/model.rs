@@ -133,6 +133,20 @@ impl ActionSquash {
     }
 }
 
+/// The frame the network reads the target's and the obstacles' positions in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum NodeFrame {
+    /// The world frame, as SPEC section 4 observes them.
+    #[default]
+    World,
+    /// The robot's: each target and obstacle position relative to the robot,
+    /// rotated so that its heading is `+x` (ahead, then left); the robot's
+    /// own node stays in the world frame, so the map's edges stay in view.
+    /// Beyond the paper; see [`crate::frame`].
+    Robot,
+}
+
 /// `ln(1 + e^x)` without overflow.
 pub fn softplus(x: f32) -> f32 {
     x.max(0.0) + (-x.abs()).exp().ln_1p()
@@ -167,6 +181,10 @@ pub struct ModelConfig {
     /// Normalise the node features by running statistics per node type
     /// (beyond the paper: false), as [`crate::obs_norm`] says.
     pub normalize_observations: bool,
+    /// The frame of the node positions the network reads (`world`, the
+    /// SPEC's, or `robot`); FAM's attention is computed in the world frame
+    /// either way.
+    pub frame: NodeFrame,
     /// Seed of the weight initialisation.
     pub init_seed: u64,
 }
@@ -185,6 +203,7 @@ impl Default for ModelConfig {
             log_std_init: 0.0,
             squash: ActionSquash::Clip,
             normalize_observations: false,
+            frame: NodeFrame::World,
             init_seed: 0,
         }
     }
@@ -228,6 +247,12 @@ impl ModelConfig {
                     shm_types::MAX_OBSTACLES,
                     self.mlp_obstacles
                 ),
+            );
+        }
+        if self.frame == NodeFrame::Robot && self.normalize_observations {
+            return invalid(
+                "model.frame",
+                "\"robot\" does not combine with model.normalize_observations, whose statistics are of world-frame features",
             );
         }
         if !self.log_std_init.is_finite() {
