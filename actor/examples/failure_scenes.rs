@@ -36,7 +36,9 @@ fn main() -> anyhow::Result<()> {
     // Timeouts: (return, distance to the target at the end, net progress
     // towards it, approach undone: the approaching steps' sum minus the net).
     let mut timeouts: Vec<(f32, f32, f32, f32)> = Vec::new();
-    // Left the map: (closest approach to the target, left by the edge behind it).
+    // Left the map: (closest approach to the target, left by the edge behind it);
+    // the approach is measured where the policy decides, every
+    // `action_repeat` physics steps.
     let mut exits: Vec<(f32, bool)> = Vec::new();
     for e in 0..episodes {
         let mut near = None;
