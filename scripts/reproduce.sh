@@ -11,7 +11,7 @@
 # obstacle count, on the same scenes as APF's apf.json): what is committed.
 #
 #   scripts/reproduce.sh [--quick] [--seeds K] [--models LIST] [--out DIR]
-#                        [--budget ITERATIONS] [--jobs J] [--no-studies]
+#                        [--budget ITERATIONS] [--jobs J] [--study-seeds K] [--no-studies]
 #
 #   --quick          a short check (1 seed, 2 short iterations, 10 episodes), minutes
 #   --seeds K        seeds per model (default 2)
@@ -19,6 +19,7 @@
 #   --out DIR        where RESULTS.md, results/ and runs/ go (default: the repository)
 #   --budget N       iterations per run (default 300, the paper's; the same for every run)
 #   --jobs J         trainings in parallel (default: nproc)
+#   --study-seeds K  seeds of each readout, head-size and mixed-size run (default 3)
 #   --no-studies     only the models: no readout / embedding studies, no mixed-size training
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
@@ -30,6 +31,7 @@ out="$root"
 budget=300
 jobs="$(nproc)"
 studies=1
+study_seeds=3
 while [ $# -gt 0 ]; do
   case "$1" in
     --quick) quick=1; shift ;;
@@ -38,17 +40,18 @@ while [ $# -gt 0 ]; do
     --out) out="$2"; shift 2 ;;
     --budget) budget="$2"; shift 2 ;;
     --jobs) jobs="$2"; shift 2 ;;
+    --study-seeds) study_seeds="$2"; shift 2 ;;
     --no-studies) studies=0; shift ;;
     -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit 0 ;;
     *) echo "reproduce.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
   esac
 done
-for v in "$seeds" "$budget" "$jobs"; do
-  case "$v" in ''|*[!0-9]*|0) echo "reproduce.sh: --seeds, --budget and --jobs must be positive numbers" >&2; exit 2 ;; esac
+for v in "$seeds" "$budget" "$jobs" "$study_seeds"; do
+  case "$v" in ''|*[!0-9]*|0) echo "reproduce.sh: --seeds, --budget, --jobs and --study-seeds must be positive numbers" >&2; exit 2 ;; esac
 done
 episodes=500
 if [ "$quick" = 1 ]; then
-  seeds=1 budget=2 episodes=10
+  seeds=1 study_seeds=1 budget=2 episodes=10
 fi
 mkdir -p "$out"
 out="$(cd "$out" && pwd)"
@@ -98,13 +101,16 @@ experiments() {
     for m in ${models//,/ }; do config "$m-s$s" "$m" "$s"; done
   done
   [ "$studies" = 1 ] || return 0
-  # The sensitivity studies (FAM-HGNN, seed 0) and the mixed-size training.
-  for r in robot-target mean max min; do config "fam-hgnn-readout-$r-s0" fam-hgnn 0 "$r"; done
-  for h in "[32]" "[128]" "[64, 64]"; do
-    local tag="${h//[\[\] ]/}"
-    config "fam-hgnn-heads-${tag//,/x}-s0" fam-hgnn 0 eq19 "$h"
+  # The sensitivity studies and the mixed-size training (FAM-HGNN), seed by
+  # seed, so that an interrupted study has whole seeds of every variant.
+  for ((s = 0; s < study_seeds; s++)); do
+    for r in robot-target mean max min; do config "fam-hgnn-readout-$r-s$s" fam-hgnn "$s" "$r"; done
+    for h in "[32]" "[128]" "[64, 64]"; do
+      local tag="${h//[\[\] ]/}"
+      config "fam-hgnn-heads-${tag//,/x}-s$s" fam-hgnn "$s" eq19 "$h"
+    done
+    config "fam-hgnn-mixed-s$s" fam-hgnn "$s" eq19 "[64]" "[3, 13]"
   done
-  for ((s = 0; s < seeds; s++)); do config "fam-hgnn-mixed-s$s" fam-hgnn "$s" eq19 "[64]" "[3, 13]"; done
 }
 
 # Trains one experiment up to the budget (resuming), then evaluates its final
