@@ -43,6 +43,19 @@ impl ParamSet {
         self.params.iter()
     }
 
+    /// Where the parameter `name` lies in the flat vector, if there is one.
+    pub fn flat_range(&self, name: &str) -> Option<std::ops::Range<usize>> {
+        let mut offset = 0;
+        for p in &self.params {
+            let n = p.var.elem_count();
+            if p.name == name {
+                return Some(offset..offset + n);
+            }
+            offset += n;
+        }
+        None
+    }
+
     /// Total number of scalars.
     pub fn len(&self) -> usize {
         self.params.iter().map(|p| p.var.elem_count()).sum()

@@ -108,7 +108,7 @@ pub fn bench_update(config: &Config, minibatch: usize, reps: usize) -> anyhow::R
         let t = Instant::now();
         let mb = buffer.minibatch_parts(&indices, &advantages, &returns, threads)?;
         phases.batch_s += t.elapsed().as_secs_f64();
-        minibatch_step(&model, &mut adam, &mut params, &mb, &cfg, phases)?;
+        minibatch_step(&model, &mut adam, &mut params, &mb, &cfg, None, phases)?;
         Ok(t.elapsed().as_secs_f64() * 1e3)
     };
     step(&mut UpdateTimes::default())?;

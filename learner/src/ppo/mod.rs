@@ -8,4 +8,7 @@ pub mod loss;
 pub mod rollout;
 pub mod update;
 
-pub use update::{learning_rate, minibatch_step, update, MinibatchStep, NonFinite, UpdateStats, UpdateTimes};
+pub use update::{
+    learning_rate, log_std_ceiling, minibatch_step, update, LogStdClamp, MinibatchStep, NonFinite,
+    UpdateStats, UpdateTimes,
+};

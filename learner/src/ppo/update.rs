@@ -71,7 +71,45 @@ pub fn learning_rate(cfg: &PpoConfig, completed: usize) -> f32 {
     (frac.max(0.0) * cfg.learning_rate as f64) as f32
 }
 
+/// The ceiling on the log std of the update that follows `completed`
+/// iterations (`ppo.log_std_ceiling`), or `None`: the paper's, no ceiling.
+pub fn log_std_ceiling(cfg: &PpoConfig, completed: usize) -> Option<f32> {
+    cfg.log_std_ceiling.and_then(|c| c.at(completed, cfg.iterations))
+}
+
+/// Where a step's parameters are clamped from above: the log std's slots
+/// of the flat vector and their ceiling.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LogStdClamp {
+    /// The log std's slots in the flat parameters.
+    pub slots: std::ops::Range<usize>,
+    /// Their ceiling.
+    pub ceiling: f32,
+}
+
+impl LogStdClamp {
+    /// The clamp of `model`'s log std at `ceiling`, if there is one.
+    pub fn new(model: &ActorCritic, ceiling: Option<f32>) -> anyhow::Result<Option<Self>> {
+        let Some(ceiling) = ceiling else {
+            return Ok(None);
+        };
+        let slots = model
+            .params
+            .flat_range("log_std")
+            .ok_or_else(|| anyhow::anyhow!("ppo.log_std_ceiling: the model has no log_std parameter"))?;
+        Ok(Some(Self { slots, ceiling }))
+    }
+
+    fn apply(&self, params: &mut [f32]) {
+        for p in &mut params[self.slots.clone()] {
+            *p = p.min(self.ceiling);
+        }
+    }
+}
+
 /// Runs the epochs of one PPO update on `buffer`; updates `model` in place.
+/// With a `clamp`, every step ends with the log std at or below its ceiling.
+#[allow(clippy::too_many_arguments)]
 pub fn update(
     model: &ActorCritic,
     adam: &mut Adam,
@@ -79,6 +117,7 @@ pub fn update(
     advantages: &[f32],
     returns: &[f32],
     cfg: &PpoConfig,
+    clamp: Option<&LogStdClamp>,
     rng: &mut Pcg64Mcg,
 ) -> anyhow::Result<UpdateStats> {
     let mut params = model.params.to_flat()?;
@@ -92,7 +131,7 @@ pub fn update(
             let mb = timed(&mut stats.times.batch_s, || {
                 buffer.minibatch_parts(mb_indices, advantages, returns, threads)
             })?;
-            let step = minibatch_step(model, adam, &mut params, &mb, cfg, &mut stats.times)?;
+            let step = minibatch_step(model, adam, &mut params, &mb, cfg, clamp, &mut stats.times)?;
             evaluated += 1;
             stats.policy_loss += step.policy_loss;
             stats.value_loss += step.value_loss;
@@ -145,6 +184,7 @@ pub fn minibatch_step(
     params: &mut [f32],
     parts: &[Minibatch],
     cfg: &PpoConfig,
+    clamp: Option<&LogStdClamp>,
     times: &mut UpdateTimes,
 ) -> anyhow::Result<MinibatchStep> {
     let coefficients = LossCoefficients::from(cfg);
@@ -180,6 +220,9 @@ pub fn minibatch_step(
         finite("gradient norm", norm)?;
         step.grad_norm = Some(norm);
         adam.step(params, &flat);
+        if let Some(clamp) = clamp {
+            clamp.apply(params);
+        }
         model.params.set_flat(params)?;
         Ok(())
     })?;
@@ -353,6 +396,10 @@ mod tests {
     /// The weights and the step after one minibatch step on `parts` shares
     /// of 256 graphs of the paper's world.
     fn one_step(parts: usize) -> (Vec<f32>, MinibatchStep) {
+        one_clamped_step(parts, None)
+    }
+
+    fn one_clamped_step(parts: usize, ceiling: Option<f32>) -> (Vec<f32>, MinibatchStep) {
         let config = model::config::Config::default();
         let m = 256;
         let (nodes, att, n) = crate::bench::update::sample_graphs(&config, m).unwrap();
@@ -377,16 +424,43 @@ mod tests {
             .minibatch_parts(&indices, &advantages, &returns, parts)
             .unwrap();
         assert_eq!(mb.len(), parts);
+        let clamp = LogStdClamp::new(&model, ceiling).unwrap();
         let step = minibatch_step(
             &model,
             &mut adam,
             &mut params,
             &mb,
             &cfg,
+            clamp.as_ref(),
             &mut UpdateTimes::default(),
         )
         .unwrap();
         (params, step)
+    }
+
+    #[test]
+    fn a_log_std_ceiling_clamps_only_the_log_std_after_the_step() {
+        let (free, _) = one_step(1);
+        let model = ActorCritic::new(&model::config::Config::default().model).unwrap();
+        let slots = model.params.flat_range("log_std").unwrap();
+        assert_eq!(slots.len(), shm_types::ACTION_DIM);
+        // The free step leaves the log std near its initial 0; a ceiling
+        // below that pins it, and every other parameter is the free step's.
+        assert!(
+            free[slots.clone()].iter().all(|&v| v > -0.5),
+            "{:?}",
+            &free[slots.clone()]
+        );
+        let (clamped, _) = one_clamped_step(1, Some(-0.5));
+        assert!(clamped[slots.clone()].iter().all(|&v| v == -0.5));
+        for (i, (a, b)) in free.iter().zip(&clamped).enumerate() {
+            if !slots.contains(&i) {
+                assert_eq!(a.to_bits(), b.to_bits(), "parameter {i}");
+            }
+        }
+        // A ceiling above it changes nothing.
+        let (loose, _) = one_clamped_step(1, Some(5.0));
+        assert_eq!(free, loose);
     }
 
     #[test]

@@ -195,6 +195,8 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         let update_start = Instant::now();
         let (adv, returns) = buffer.advantages_and_returns(config.ppo.gamma, config.ppo.gae_lambda);
         run.adam.lr = ppo::learning_rate(&config.ppo, run.state.iteration);
+        let clamp =
+            ppo::LogStdClamp::new(&run.model, ppo::log_std_ceiling(&config.ppo, run.state.iteration))?;
         let stats = ppo::update(
             &run.model,
             &mut run.adam,
@@ -202,6 +204,7 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
             &adv,
             &returns,
             &config.ppo,
+            clamp.as_ref(),
             &mut run.state.rng,
         )
         .with_context(|| {

@@ -1,6 +1,6 @@
 //! `[ppo]`: PPO with Stable-Baselines3 semantics (SPEC section 8).
 
-use super::checks::{at_least_one, invalid, non_negative, positive, unit_interval};
+use super::checks::{at_least_one, finite, invalid, non_negative, positive, unit_interval};
 use super::ConfigError;
 use serde::{Deserialize, Serialize};
 
@@ -58,12 +58,69 @@ pub struct PpoConfig {
     /// from one iteration to the next, and an average of the last ones
     /// swings less.
     pub ema_decay: f32,
+    /// A ceiling on the policy's log std that falls late in training (not
+    /// the paper's: none, `[ppo.log_std_ceiling]` absent). The deterministic
+    /// policy is evaluated, but a learned std stays wide to the end, so the
+    /// closed loop of the mean alone is never trained; a ceiling that
+    /// narrows only late keeps the early exploration.
+    pub log_std_ceiling: Option<LogStdCeiling>,
     /// Iterations of collect-then-update.
     pub iterations: usize,
     /// Threads that compute a minibatch's gradient, each on its share of
     /// the graphs (0: one per core). Not a recipe value: a run is
     /// reproducible for a given thread count, and 1 sums as one thread always has.
     pub threads: usize,
+}
+
+/// `[ppo.log_std_ceiling]`: after the first `from` share of the iterations,
+/// every optimiser step ends with the log std clamped from above to a
+/// ceiling that falls linearly from `start` to `end` at the last update.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LogStdCeiling {
+    /// Share of the iterations, in [0, 1), before the ceiling applies.
+    pub from: f32,
+    /// The ceiling at the first update it applies to is `start` moved one
+    /// step towards `end`.
+    pub start: f32,
+    /// The ceiling at the last update.
+    pub end: f32,
+}
+
+impl LogStdCeiling {
+    /// The ceiling of the update that follows `completed` of `iterations`
+    /// iterations, or `None` before it applies.
+    pub fn at(&self, completed: usize, iterations: usize) -> Option<f32> {
+        let first = (self.from as f64 * iterations as f64).round() as usize;
+        let update = completed + 1;
+        if update <= first || iterations <= first {
+            return None;
+        }
+        let frac = ((update - first) as f64 / (iterations - first) as f64).min(1.0);
+        Some((self.start as f64 + frac * (self.end as f64 - self.start as f64)) as f32)
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        finite("ppo.log_std_ceiling.from", self.from)?;
+        if !(0.0..1.0).contains(&self.from) {
+            return invalid(
+                "ppo.log_std_ceiling.from",
+                format!("must be in [0, 1) (a share of ppo.iterations), got {}", self.from),
+            );
+        }
+        finite("ppo.log_std_ceiling.start", self.start)?;
+        finite("ppo.log_std_ceiling.end", self.end)?;
+        if self.end > self.start {
+            return invalid(
+                "ppo.log_std_ceiling.end",
+                format!(
+                    "must not exceed ppo.log_std_ceiling.start = {} (the ceiling falls), got {}",
+                    self.start, self.end
+                ),
+            );
+        }
+        Ok(())
+    }
 }
 
 /// The most gradient threads `ppo.threads` takes: each is a thread spawned
@@ -91,6 +148,7 @@ impl Default for PpoConfig {
             noise_repeat: 1,
             max_grad_norm: 0.5,
             ema_decay: 0.0,
+            log_std_ceiling: None,
             iterations: 300,
             threads: 0,
         }
@@ -147,6 +205,9 @@ impl PpoConfig {
                 format!("must be in [0, 1) (0: no average), got {}", self.ema_decay),
             );
         }
+        if let Some(ceiling) = &self.log_std_ceiling {
+            ceiling.validate()?;
+        }
         if self.threads > MAX_GRADIENT_THREADS {
             return invalid(
                 "ppo.threads",
@@ -157,5 +218,48 @@ impl PpoConfig {
             );
         }
         positive("ppo.max_grad_norm", self.max_grad_norm)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_log_std_ceiling_falls_linearly_after_its_share_of_the_iterations() {
+        let c = LogStdCeiling {
+            from: 0.5,
+            start: 0.0,
+            end: -1.0,
+        };
+        // 10 iterations: updates 1-5 free, then 6..=10 at -0.2 .. -1.0.
+        assert_eq!(c.at(0, 10), None);
+        assert_eq!(c.at(4, 10), None);
+        assert_eq!(c.at(5, 10), Some(-0.2));
+        assert_eq!(c.at(7, 10), Some(-0.6));
+        assert_eq!(c.at(9, 10), Some(-1.0));
+        // A resumed run past its budget stays at the end value.
+        assert_eq!(c.at(20, 10), Some(-1.0));
+    }
+
+    #[test]
+    fn a_rising_or_misplaced_ceiling_is_refused_by_field() {
+        let mut cfg = PpoConfig {
+            log_std_ceiling: Some(LogStdCeiling {
+                from: 0.5,
+                start: -1.0,
+                end: 0.0,
+            }),
+            ..PpoConfig::default()
+        };
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("ppo.log_std_ceiling.end"), "{err}");
+        cfg.log_std_ceiling = Some(LogStdCeiling {
+            from: 1.0,
+            start: 0.0,
+            end: -1.0,
+        });
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("ppo.log_std_ceiling.from"), "{err}");
     }
 }
