@@ -43,17 +43,20 @@ impl ParamSet {
         self.params.iter()
     }
 
+    /// Every parameter with the slots it takes in the flat vector.
+    fn with_flat_ranges(&self) -> impl Iterator<Item = (&Param, std::ops::Range<usize>)> {
+        self.params.iter().scan(0, |offset, p| {
+            let start = *offset;
+            *offset += p.var.elem_count();
+            Some((p, start..*offset))
+        })
+    }
+
     /// Where the parameter `name` lies in the flat vector, if there is one.
     pub fn flat_range(&self, name: &str) -> Option<std::ops::Range<usize>> {
-        let mut offset = 0;
-        for p in &self.params {
-            let n = p.var.elem_count();
-            if p.name == name {
-                return Some(offset..offset + n);
-            }
-            offset += n;
-        }
-        None
+        self.with_flat_ranges()
+            .find(|(p, _)| p.name == name)
+            .map(|(_, range)| range)
     }
 
     /// Total number of scalars.
@@ -95,15 +98,9 @@ impl ParamSet {
         if flat.len() != self.len() {
             candle_core::bail!("{} values for {} parameters", flat.len(), self.len());
         }
-        let mut offset = 0;
-        for p in &self.params {
-            let n = p.var.elem_count();
-            p.var.set(&Tensor::from_slice(
-                &flat[offset..offset + n],
-                p.var.shape(),
-                &Device::Cpu,
-            )?)?;
-            offset += n;
+        for (p, range) in self.with_flat_ranges() {
+            p.var
+                .set(&Tensor::from_slice(&flat[range], p.var.shape(), &Device::Cpu)?)?;
         }
         Ok(())
     }
@@ -111,13 +108,10 @@ impl ParamSet {
     /// The name of the first parameter holding a NaN or an infinity in the
     /// flat vector `flat` (laid out as [`ParamSet::to_flat`]), if any.
     pub fn first_non_finite(&self, flat: &[f32]) -> Option<&str> {
-        let mut offset = 0;
-        for p in &self.params {
-            let n = p.var.elem_count();
-            if flat.get(offset..offset + n)?.iter().any(|v| !v.is_finite()) {
+        for (p, range) in self.with_flat_ranges() {
+            if flat.get(range)?.iter().any(|v| !v.is_finite()) {
                 return Some(&p.name);
             }
-            offset += n;
         }
         None
     }
