@@ -18,6 +18,12 @@ use crate::params::{orthogonal, ParamSet};
 /// `ln(2 pi) / 2`.
 const HALF_LN_TWO_PI: f32 = 0.918_938_5;
 
+/// Up to this many graphs, a forward pass gives each graph exactly the
+/// numbers it gets alone (the heads' `gemm` computes a product of at most
+/// four rows as it computes one; larger ones in another order). Evaluations
+/// batch this many episodes, so they play each as it plays alone.
+pub const SAME_AS_ALONE: usize = 4;
+
 /// The encoder (a graph network and its readout, or the flat MLP), a policy
 /// MLP for the action means, a value MLP, and a state-independent log
 /// standard deviation. The encoder is shared by both heads.
@@ -283,7 +289,8 @@ impl ActorCritic {
         (self.log_std.clone() + (0.5 + HALF_LN_TWO_PI) as f64)?.sum_all()
     }
 
-    /// Means and values of a batch as plain numbers.
+    /// Means and values of a batch as plain numbers. A batch of at most
+    /// [`SAME_AS_ALONE`] graphs gives each graph the bits it gets alone.
     pub fn act(&self, batch: &GraphBatch) -> Result<(Vec<[f32; ACTION_DIM]>, Vec<f32>)> {
         let out = self.forward_pass(batch, Pass::Act)?;
         let means = out

@@ -33,7 +33,7 @@ pub mod seed;
 #[cfg(test)]
 mod tests;
 
-pub use actor_critic::{gaussian_sample, ActorCritic, PolicyOutput};
+pub use actor_critic::{gaussian_sample, ActorCritic, PolicyOutput, SAME_AS_ALONE};
 pub use batch::GraphBatch;
 pub use config::{ActionSquash, Activation, ModelConfig, ModelKind, Readout};
 

@@ -6,7 +6,7 @@ use candle_core::Tensor;
 use crate::encoder::Network;
 use crate::fam_hgnn::Pass;
 use crate::params::ParamSet;
-use crate::{ActionSquash, ActorCritic, GraphBatch, ModelConfig, ModelKind};
+use crate::{ActionSquash, ActorCritic, GraphBatch, ModelConfig, ModelKind, SAME_AS_ALONE};
 
 fn node_type(i: usize) -> usize {
     i.min(2)
@@ -597,6 +597,37 @@ fn acting_gives_the_training_pass_s_numbers_exactly() {
     }
 }
 
+/// Up to [`SAME_AS_ALONE`] graphs, a batch gives each graph the bits it gets
+/// alone, at any place in the batch: an evaluation that batches that many
+/// episodes plays every episode as a one-at-a-time evaluation does.
+#[test]
+fn up_to_a_few_graphs_act_as_each_does_alone() {
+    for kind in ModelKind::ALL {
+        let model = nudged(kind, |c| c.mlp_obstacles = 5);
+        let scenes: Vec<_> = (0..9).map(|s| scene(5, s)).collect();
+        let bits = |(m, v): (Vec<[f32; 2]>, Vec<f32>)| {
+            m.into_iter()
+                .zip(v)
+                .map(|(m, v)| [m[0].to_bits(), m[1].to_bits(), v.to_bits()])
+                .collect::<Vec<_>>()
+        };
+        let alone: Vec<_> = scenes
+            .iter()
+            .map(|s| bits(model.act(&batch_of(std::slice::from_ref(s))).unwrap())[0])
+            .collect();
+        for size in 2..=SAME_AS_ALONE {
+            for first in 0..=scenes.len() - size {
+                let batch = bits(model.act(&batch_of(&scenes[first..first + size])).unwrap());
+                assert_eq!(
+                    batch,
+                    alone[first..first + size],
+                    "{kind:?}: {size} graphs from {first}"
+                );
+            }
+        }
+    }
+}
+
 fn nudged(kind: ModelKind, extra: impl FnOnce(&mut ModelConfig)) -> ActorCritic {
     let mut cfg = ModelConfig {
         kind,
@@ -863,7 +894,13 @@ fn each_readout_keeps_its_blocks_of_eq19() {
             .collect();
         assert_close(&got, &want, &format!("{readout:?}"));
         // The heads take the narrower input, and the whole model runs.
-        let (means, values) = model.act(&batch_of(&scenes)).unwrap();
+        let (means, values): (Vec<[f32; 2]>, Vec<f32>) = scenes
+            .iter()
+            .map(|s| {
+                let (m, v) = model.act(&batch_of(std::slice::from_ref(s))).unwrap();
+                (m[0], v[0])
+            })
+            .unzip();
         assert_eq!((means.len(), values.len()), (2, 2));
     }
 }

@@ -22,6 +22,26 @@ pub trait Policy {
         let _ = seed;
     }
 
+    /// How many episodes an evaluation may run side by side through
+    /// [`Policy::act_slots`] (1: one at a time, through [`Policy::act`]).
+    fn lockstep(&self) -> usize {
+        1
+    }
+
+    /// Episode `seed` starts in slot `slot` (below [`Policy::lockstep`]) of
+    /// an evaluation running several side by side.
+    fn begin_episode_in(&mut self, slot: usize, seed: u64) {
+        debug_assert_eq!(slot, 0, "a policy of lockstep 1 has one slot");
+        self.begin_episode(seed);
+    }
+
+    /// The actions of several episodes at once: `(slot, observation)` pairs,
+    /// each slot's episode begun by [`Policy::begin_episode_in`]. Each action
+    /// is the one [`Policy::act`] would give that episode alone.
+    fn act_slots(&mut self, obs: &[(usize, &GraphObservation)]) -> anyhow::Result<Vec<[f32; 2]>> {
+        obs.iter().map(|(_, o)| self.act(o)).collect()
+    }
+
     /// A copy that acts as this one does, for another thread of an
     /// evaluation (`None`: the policy evaluates on one thread).
     fn fork(&self) -> Option<Box<dyn Policy + Send>> {

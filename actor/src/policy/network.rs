@@ -48,8 +48,14 @@ pub struct NetworkPolicy {
     nodes: Vec<f32>,
     attention: Vec<f32>,
     mode: ActionMode,
-    rng: Pcg64Mcg,
+    /// The sampling noise of each slot's episode ([`Policy::begin_episode_in`]).
+    rngs: Vec<Pcg64Mcg>,
 }
+
+/// Episodes a network evaluates side by side, their graphs in one forward
+/// pass: a few graphs cost little more than one, and up to
+/// [`model::SAME_AS_ALONE`] each acts exactly as it does alone.
+pub const LOCKSTEP: usize = model::SAME_AS_ALONE;
 
 impl NetworkPolicy {
     /// Loads the evaluated weights of a checkpoint (the weights' moving
@@ -94,7 +100,7 @@ impl NetworkPolicy {
             nodes: Vec::new(),
             attention: Vec::new(),
             mode: ActionMode::Mean,
-            rng: Pcg64Mcg::seed_from_u64(0),
+            rngs: vec![Pcg64Mcg::seed_from_u64(0); LOCKSTEP],
         }
     }
 
@@ -116,26 +122,58 @@ impl Policy for NetworkPolicy {
     }
 
     fn act(&mut self, obs: &GraphObservation) -> anyhow::Result<[f32; 2]> {
-        let n = obs.n_nodes();
-        self.nodes.resize(n * NODE_FEATURES, 0.0);
-        self.attention.resize(n * n, 0.0);
-        obs.write_compact(&mut self.nodes, &mut self.attention);
+        Ok(self.act_slots(&[(0, obs)])?[0])
+    }
+
+    fn lockstep(&self) -> usize {
+        LOCKSTEP
+    }
+
+    fn begin_episode_in(&mut self, slot: usize, seed: u64) {
+        self.rngs[slot] = Pcg64Mcg::seed_from_u64(model::seed::derive(seed, &[0x5A3]));
+    }
+
+    /// One forward pass for all the graphs (each graph's mean is the same in
+    /// any batch: the network computes every graph on its own).
+    fn act_slots(&mut self, obs: &[(usize, &GraphObservation)]) -> anyhow::Result<Vec<[f32; 2]>> {
+        let Some((_, first)) = obs.first() else {
+            return Ok(Vec::new());
+        };
+        let n = first.n_nodes();
+        let (nf, na) = (n * NODE_FEATURES, n * n);
+        self.nodes.resize(obs.len() * nf, 0.0);
+        self.attention.resize(obs.len() * na, 0.0);
+        for (k, (_, o)) in obs.iter().enumerate() {
+            anyhow::ensure!(
+                o.n_nodes() == n,
+                "the episodes of one forward pass share their graph size"
+            );
+            o.write_compact(
+                &mut self.nodes[k * nf..(k + 1) * nf],
+                &mut self.attention[k * na..(k + 1) * na],
+            );
+        }
         let batch = GraphBatch::from_slices(&self.nodes, &self.attention, n)?;
         let (means, _) = self.model.act(&batch)?;
-        let mean = means[0];
-        let sample = match self.mode {
-            ActionMode::Mean => mean,
-            ActionMode::Sample => {
-                let log_std = self.model.log_std_values()?;
-                let mut a = mean;
-                for (k, x) in a.iter_mut().enumerate() {
-                    let noise: f32 = StandardNormal.sample(&mut self.rng);
-                    *x += log_std[k].exp() * noise;
-                }
-                a
-            }
+        let log_std = match self.mode {
+            ActionMode::Mean => None,
+            ActionMode::Sample => Some(self.model.log_std_values()?),
         };
-        Ok(self.model.config().squash.apply(sample))
+        let squash = self.model.config().squash;
+        Ok(obs
+            .iter()
+            .zip(means)
+            .map(|(&(slot, _), mean)| {
+                let mut a = mean;
+                if let Some(log_std) = &log_std {
+                    for (k, x) in a.iter_mut().enumerate() {
+                        let noise: f32 = StandardNormal.sample(&mut self.rngs[slot]);
+                        *x += log_std[k].exp() * noise;
+                    }
+                }
+                squash.apply(a)
+            })
+            .collect())
     }
 
     fn fork(&self) -> Option<Box<dyn Policy + Send>> {
@@ -145,12 +183,12 @@ impl Policy for NetworkPolicy {
             nodes: Vec::new(),
             attention: Vec::new(),
             mode: self.mode,
-            rng: self.rng.clone(),
+            rngs: self.rngs.clone(),
         }))
     }
 
     fn begin_episode(&mut self, seed: u64) {
-        self.rng = Pcg64Mcg::seed_from_u64(model::seed::derive(seed, &[0x5A3]));
+        self.begin_episode_in(0, seed);
     }
 
     fn check_obstacles(&self, obstacles: usize) -> anyhow::Result<()> {

@@ -2,6 +2,7 @@
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
+use anyhow::Context;
 use serde::Serialize;
 
 use crate::policy::Policy;
@@ -130,10 +131,11 @@ pub fn run_episode(
 /// Evaluates `policy` for `episodes` episodes at each obstacle count,
 /// calling `progress` after each episode.
 ///
-/// The episodes run on `threads` threads, each with a world and a
-/// [`Policy::fork`] of its own, where the policy forks (else on this thread
-/// alone). An episode depends on its seed alone, so the rows are the same
-/// for every thread count.
+/// The episodes run on `threads` threads, each with a [`Policy::fork`] of
+/// its own, where the policy forks (else on this thread alone), and each
+/// thread runs [`Policy::lockstep`] episodes side by side, a world each, their
+/// actions from one call. An episode depends on its seed alone, so the rows
+/// are the same for every thread count.
 pub fn evaluate(
     config: &Config,
     policy: &mut dyn Policy,
@@ -199,9 +201,29 @@ impl<'a> EpisodeQueue<'a> {
         }
     }
 
-    /// Runs episodes under `policy` in a world of its own until none is
-    /// left; returns each with its index.
+    /// The next episode's index, or `None` when none is left (or a worker failed).
+    fn take(&self) -> Option<usize> {
+        let e = self.next.fetch_add(1, Ordering::Relaxed);
+        (e < self.episodes && !self.failed.load(Ordering::Relaxed)).then_some(e)
+    }
+
+    /// Runs episodes under `policy` until none is left, [`Policy::lockstep`]
+    /// of them side by side, each in a world of its own, their actions from
+    /// one call; returns each with its index. Every episode steps as
+    /// [`run_episode`] would step it alone.
     fn work(
+        &self,
+        policy: &mut dyn Policy,
+        progress: &(impl Fn() + Sync),
+    ) -> anyhow::Result<Vec<(usize, EpisodeOutcome)>> {
+        let result = self.work_in_lockstep(policy, progress);
+        if result.is_err() {
+            self.failed.store(true, Ordering::Relaxed);
+        }
+        result
+    }
+
+    fn work_in_lockstep(
         &self,
         policy: &mut dyn Policy,
         progress: &(impl Fn() + Sync),
@@ -210,22 +232,69 @@ impl<'a> EpisodeQueue<'a> {
             obstacles: self.obstacles,
             ..self.config.world.clone()
         };
-        let mut world = World::new(&world_config, &self.config.reward)?;
+        /// One slot's episode in progress.
+        struct Running {
+            episode: usize,
+            world: World,
+            obs: GraphObservation,
+        }
+        let mut slots: Vec<Option<Running>> = Vec::new();
+        let mut idle_worlds = Vec::new();
+        for _ in 0..policy.lockstep().max(1) {
+            idle_worlds.push(World::new(&world_config, &self.config.reward)?);
+            slots.push(None);
+        }
         let mut done = Vec::new();
         loop {
-            let e = self.next.fetch_add(1, Ordering::Relaxed);
-            if e >= self.episodes || self.failed.load(Ordering::Relaxed) {
+            // Every empty slot starts the next episode, while any is left.
+            for (k, slot) in slots.iter_mut().enumerate().filter(|(_, s)| s.is_none()) {
+                let Some(e) = self.take() else { break };
+                let mut world = idle_worlds.pop().expect("a world for every empty slot");
+                let seed = episode_seed(self.base_seed, self.obstacles, e);
+                world.reset(seed);
+                policy.begin_episode_in(k, seed);
+                let mut obs = GraphObservation::default();
+                obs.observe(&world, self.fam);
+                *slot = Some(Running {
+                    episode: e,
+                    world,
+                    obs,
+                });
+            }
+            let running: Vec<(usize, &GraphObservation)> = slots
+                .iter()
+                .enumerate()
+                .filter_map(|(k, s)| s.as_ref().map(|r| (k, &r.obs)))
+                .collect();
+            if running.is_empty() {
                 return Ok(done);
             }
-            let seed = episode_seed(self.base_seed, self.obstacles, e);
-            match run_episode(&mut world, self.fam, policy, seed, |_, _| {}) {
-                Ok(outcome) => done.push((e, outcome)),
-                Err(err) => {
-                    self.failed.store(true, Ordering::Relaxed);
-                    return Err(err.context(format!("episode {e}")));
+            let actions = policy.act_slots(&running)?;
+            let stepped: Vec<usize> = running.iter().map(|&(k, _)| k).collect();
+            for (k, action) in stepped.into_iter().zip(actions) {
+                let r = slots[k].as_mut().expect("a running slot");
+                let step = r
+                    .world
+                    .step(action)
+                    .with_context(|| format!("episode {}", r.episode))?;
+                match step.info.cause {
+                    None => r.obs.observe(&r.world, self.fam),
+                    Some(cause) => {
+                        let r = slots[k].take().expect("a running slot");
+                        done.push((
+                            r.episode,
+                            EpisodeOutcome {
+                                cause,
+                                collided: step.info.collided,
+                                episode_return: r.world.episode_return(),
+                                steps: r.world.steps(),
+                            },
+                        ));
+                        idle_worlds.push(r.world);
+                        progress();
+                    }
                 }
             }
-            progress();
         }
     }
 }
@@ -297,6 +366,40 @@ mod tests {
         .unwrap();
         assert_eq!(one, four);
         assert_eq!(steps.into_inner(), 6, "progress once an episode");
+    }
+
+    #[test]
+    fn a_network_plays_each_episode_as_it_does_alone() {
+        let mut c = Config::default();
+        c.world.max_steps = 1500;
+        c.model.init_seed = 9;
+        let model = model::ActorCritic::new(&c.model).unwrap();
+        // Weights off their initial values, so that episodes end at different steps.
+        let flat: Vec<f32> = model.params.to_flat().unwrap().iter().map(|w| 3.0 * w).collect();
+        model.params.set_flat(&flat).unwrap();
+        let fam = Fam::new(&c.fam);
+        for mode in [ActionMode::Mean, ActionMode::Sample] {
+            let mut net = NetworkPolicy::from_model(model.clone(), "net".into()).with_mode(mode);
+            assert!(net.lockstep() > 1, "the network batches its episodes");
+            let (n, episodes) = (4, 11);
+            let mut alone = NetworkPolicy::from_model(model.clone(), "net".into()).with_mode(mode);
+            let wc = WorldConfig {
+                obstacles: n,
+                ..c.world.clone()
+            };
+            let mut world = World::new(&wc, &c.reward).unwrap();
+            let one_at_a_time: Vec<EpisodeOutcome> = (0..episodes)
+                .map(|e| run_episode(&mut world, &fam, &mut alone, episode_seed(3, n, e), |_, _| {}).unwrap())
+                .collect();
+            let lengths: std::collections::HashSet<_> = one_at_a_time.iter().map(|o| o.steps).collect();
+            // Episodes that end at different steps: slots refill out of step.
+            assert!(
+                lengths.len() > 1,
+                "{mode:?}: episodes of several lengths, {lengths:?}"
+            );
+            let rows = evaluate(&c, &mut net, &[n], episodes, 3, 1, || {}).unwrap();
+            assert_eq!(rows[0], EvalRow::from_outcomes(n, &one_at_a_time), "{mode:?}");
+        }
     }
 
     #[test]
