@@ -13,7 +13,7 @@ use crate::fam_hgnn::{Dense, Pass};
 use crate::fused_mlp::FusedMlp;
 use crate::obs_norm::{ObsNorm, RunningStats};
 use crate::ops;
-use crate::params::{orthogonal, ParamSet};
+use crate::params::{orthogonal, ActValues, ParamSet};
 
 /// `ln(2 pi) / 2`.
 const HALF_LN_TWO_PI: f32 = 0.918_938_5;
@@ -123,6 +123,7 @@ impl ActorCritic {
             p.var
                 .set(&Tensor::from_slice(values, p.var.dims(), p.var.device())?)?;
         }
+        self.params.values_changed();
         Ok(())
     }
 
@@ -208,6 +209,7 @@ impl ActorCritic {
 struct Head {
     layers: Vec<Dense>,
     fused: FusedMlp,
+    act_values: ActValues,
 }
 
 impl Head {
@@ -239,6 +241,7 @@ impl Head {
         }
         let widths = std::iter::once(inp).chain(hidden.iter().copied()).chain([out]);
         Ok(Self {
+            act_values: ActValues::new(params),
             layers,
             fused: FusedMlp::new(widths.collect()),
         })
@@ -246,7 +249,8 @@ impl Head {
 
     /// The fused op ([`crate::fused_mlp`]).
     fn forward(&self, x: &Tensor, pass: Pass) -> Result<Tensor> {
-        self.fused.apply(x, &Dense::flat(&self.layers, pass)?)
+        self.fused
+            .apply(x, &Dense::flat(&self.layers, pass, &self.act_values)?)
     }
 
     /// Op by op, each layer a `candle_nn::Linear`.

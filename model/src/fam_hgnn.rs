@@ -18,7 +18,7 @@ use shm_types::NODE_FEATURES;
 use crate::batch::GraphBatch;
 use crate::config::{Activation, ModelConfig, ModelKind};
 use crate::ops;
-use crate::params::{xavier_uniform, ParamSet};
+use crate::params::{xavier_uniform, ActValues, ParamSet};
 
 /// The edge types of SPEC section 6.
 pub mod edge {
@@ -85,9 +85,13 @@ impl Dense {
     /// (each weight row-major): what the fused ops take, with the gradient
     /// flowing back to every layer's tensors in [`Pass::Train`], as plain
     /// values in [`Pass::Act`].
-    pub fn flat<'a>(layers: impl IntoIterator<Item = &'a Dense>, pass: Pass) -> Result<Tensor> {
+    pub fn flat<'a>(
+        layers: impl IntoIterator<Item = &'a Dense>,
+        pass: Pass,
+        kept: &ActValues,
+    ) -> Result<Tensor> {
         if pass == Pass::Act {
-            return ops::concat_values(layers.into_iter().flat_map(|l| [&l.w, &l.b]));
+            return kept.get(|| ops::concat_values(layers.into_iter().flat_map(|l| [&l.w, &l.b])));
         }
         let mut parts = Vec::new();
         for layer in layers {
@@ -262,6 +266,7 @@ pub struct FamHgnn {
     activation: Activation,
     kind: ModelKind,
     fused: crate::fused::FusedGnn,
+    act_values: ActValues,
 }
 
 impl FamHgnn {
@@ -283,6 +288,7 @@ impl FamHgnn {
         }
         let fused = crate::fused::FusedGnn::new(&cfg.gnn_sizes, cfg.activation);
         Ok(Self {
+            act_values: ActValues::new(params),
             layers,
             activation: cfg.activation,
             kind: cfg.kind,
@@ -333,6 +339,7 @@ impl FamHgnn {
                 .iter()
                 .flat_map(|layer| layer.msg.iter().chain(&layer.self_loop)),
             pass,
+            &self.act_values,
         )?;
         self.fused.apply(&params, &batch.nodes, &attention)
     }

@@ -19,7 +19,7 @@ use crate::config::{Activation, ModelConfig};
 use crate::fam_hgnn::Pass;
 use crate::lanes::{load_vectors, store_vectors, LANES};
 use crate::ops;
-use crate::params::{xavier_uniform, ParamSet};
+use crate::params::{xavier_uniform, ActValues, ParamSet};
 
 /// One multi-head attention layer.
 #[derive(Debug, Clone)]
@@ -44,6 +44,7 @@ pub struct Gat {
     pub layers: Vec<GatLayer>,
     activation: Activation,
     fused: crate::fused_gat::FusedGat,
+    act_values: ActValues,
 }
 
 impl Gat {
@@ -83,6 +84,7 @@ impl Gat {
             inp = width;
         }
         Ok(Self {
+            act_values: ActValues::new(params),
             layers,
             activation: cfg.activation,
             fused: crate::fused_gat::FusedGat::new(&cfg.gnn_sizes, heads, cfg.activation),
@@ -94,11 +96,13 @@ impl Gat {
     /// backward.
     pub fn forward(&self, batch: &GraphBatch, pass: Pass) -> Result<Tensor> {
         let params = if pass == Pass::Act {
-            ops::concat_values(
-                self.layers
-                    .iter()
-                    .flat_map(|l| [&l.w, &l.a_src, &l.a_dst, &l.bias]),
-            )?
+            self.act_values.get(|| {
+                ops::concat_values(
+                    self.layers
+                        .iter()
+                        .flat_map(|l| [&l.w, &l.a_src, &l.a_dst, &l.bias]),
+                )
+            })?
         } else {
             let mut parts = Vec::new();
             for l in &self.layers {

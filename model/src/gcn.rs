@@ -17,7 +17,7 @@ use crate::config::{Activation, ModelConfig, ModelKind};
 use crate::fam_hgnn::{Dense, Pass};
 use crate::fused_gcn::FusedGcn;
 use crate::ops;
-use crate::params::ParamSet;
+use crate::params::{ActValues, ParamSet};
 
 /// The GCN layers.
 #[derive(Debug, Clone)]
@@ -27,6 +27,7 @@ pub struct Gcn {
     activation: Activation,
     fam: bool,
     fused: FusedGcn,
+    act_values: ActValues,
 }
 
 impl Gcn {
@@ -39,6 +40,7 @@ impl Gcn {
             inp = out;
         }
         Ok(Self {
+            act_values: ActValues::new(params),
             layers,
             activation: cfg.activation,
             fam: cfg.kind == ModelKind::FamGcn,
@@ -56,7 +58,7 @@ impl Gcn {
     /// backward.
     pub fn forward(&self, batch: &GraphBatch, pass: Pass) -> Result<Tensor> {
         let adjacency = normalised_adjacency(&batch.attention, self.fam)?;
-        let params = Dense::flat(&self.layers, pass)?;
+        let params = Dense::flat(&self.layers, pass, &self.act_values)?;
         self.fused.apply(&params, &batch.nodes, &adjacency)
     }
 

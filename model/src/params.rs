@@ -4,6 +4,9 @@
 //! what the learner publishes to the actors; the order is the insertion
 //! order, the same in every process that builds the same model.
 
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
 use candle_core::{Device, Result, Tensor, Var};
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -14,14 +17,66 @@ use rand_pcg::Pcg64Mcg;
 pub struct Param {
     /// Dotted name, e.g. `gnn.0.msg.3.weight`.
     pub name: String,
-    /// The trainable tensor.
+    /// The trainable tensor. Change its values through its [`ParamSet`]
+    /// only ([`ParamSet::set_flat`], or then [`ParamSet::values_changed`]):
+    /// an actor's pass keeps a copy of them until then ([`ActValues`]).
     pub var: Var,
 }
 
-/// The parameters of a model, in creation order.
+/// The flat parameter values an actor's pass ([`crate::fam_hgnn::Pass::Act`])
+/// hands a fused op, kept from pass to pass until a parameter of its
+/// [`ParamSet`] changes: copying them out anew was a quarter of a small
+/// batch's forward pass.
+#[derive(Debug)]
+pub struct ActValues {
+    version: Arc<AtomicU64>,
+    kept: Mutex<Option<(u64, Tensor)>>,
+}
+
+impl Clone for ActValues {
+    /// An empty copy following the same parameters: the clone builds its
+    /// own values on its first pass.
+    fn clone(&self) -> Self {
+        Self {
+            version: self.version.clone(),
+            kept: Mutex::new(None),
+        }
+    }
+}
+
+impl ActValues {
+    /// Values of `params` (built on first use).
+    pub fn new(params: &ParamSet) -> Self {
+        Self {
+            version: params.version.clone(),
+            kept: Mutex::new(None),
+        }
+    }
+
+    /// The kept values, or those of `build` where a parameter changed since.
+    pub fn get(&self, build: impl FnOnce() -> Result<Tensor>) -> Result<Tensor> {
+        // Read before building: a change during the build leaves an older
+        // version beside the values, so the next pass rebuilds them.
+        let version = self.version.load(Ordering::SeqCst);
+        let mut kept = self.kept.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((v, values)) = kept.as_ref() {
+            if *v == version {
+                return Ok(values.clone());
+            }
+        }
+        let values = build()?;
+        *kept = Some((version, values.clone()));
+        Ok(values)
+    }
+}
+
+/// The parameters of a model, in creation order. Clones share the
+/// parameters (and so their [`ActValues`] follow either's changes).
 #[derive(Debug, Clone, Default)]
 pub struct ParamSet {
     params: Vec<Param>,
+    /// Moves with every change of the values.
+    version: Arc<AtomicU64>,
 }
 
 impl ParamSet {
@@ -84,6 +139,12 @@ impl ParamSet {
         h
     }
 
+    /// Marks the values as changed, after a parameter's `var` was set
+    /// directly: every [`ActValues`] of them is rebuilt on its next use.
+    pub fn values_changed(&self) {
+        self.version.fetch_add(1, Ordering::SeqCst);
+    }
+
     /// All values as one vector, in order.
     pub fn to_flat(&self) -> Result<Vec<f32>> {
         let mut flat = Vec::with_capacity(self.len());
@@ -102,6 +163,7 @@ impl ParamSet {
             p.var
                 .set(&Tensor::from_slice(&flat[range], p.var.shape(), &Device::Cpu)?)?;
         }
+        self.values_changed();
         Ok(())
     }
 
@@ -180,6 +242,38 @@ pub fn orthogonal(rng: &mut Pcg64Mcg, rows: usize, cols: usize, gain: f32) -> Ve
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn act_values_are_kept_until_a_parameter_changes() {
+        let mut a = ParamSet::default();
+        a.add("w", vec![1.0, 2.0], &[2]).unwrap();
+        let kept = ActValues::new(&a);
+        let builds = std::cell::Cell::new(0);
+        let get = || {
+            kept.get(|| {
+                builds.set(builds.get() + 1);
+                Tensor::new(a.to_flat()?, &Device::Cpu)
+            })
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+        };
+        assert_eq!(get(), [1.0, 2.0]);
+        assert_eq!(get(), [1.0, 2.0]);
+        assert_eq!(builds.get(), 1, "kept while nothing changed");
+        a.set_flat(&[3.0, 4.0]).unwrap();
+        assert_eq!(get(), [3.0, 4.0], "rebuilt after the change");
+        assert_eq!(builds.get(), 2);
+        // Another model's changes leave them; a clone's are this model's.
+        let mut b = ParamSet::default();
+        b.add("v", vec![0.0], &[1]).unwrap();
+        b.set_flat(&[5.0]).unwrap();
+        get();
+        assert_eq!(builds.get(), 2);
+        a.clone().set_flat(&[6.0, 7.0]).unwrap();
+        assert_eq!(get(), [6.0, 7.0]);
+        assert_eq!(builds.get(), 3);
+    }
+
     use super::*;
     use rand::SeedableRng;
 
