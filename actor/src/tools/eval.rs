@@ -25,6 +25,19 @@ pub struct EpisodeOutcome {
     pub steps: u32,
 }
 
+impl EpisodeOutcome {
+    /// The outcome of `world`'s episode, which ended on its last step for
+    /// `cause` (`collided`: whether it ever collided).
+    fn of_ended(world: &World, cause: EndCause, collided: bool) -> Self {
+        Self {
+            cause,
+            collided,
+            episode_return: world.episode_return(),
+            steps: world.steps(),
+        }
+    }
+}
+
 /// One row of the size-transfer table: rates are fractions of the episodes.
 #[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct EvalRow {
@@ -118,12 +131,7 @@ pub fn run_episode(
         on_step(world, &obs);
         let step = world.step(policy.act(&obs)?)?;
         if let Some(cause) = step.info.cause {
-            return Ok(EpisodeOutcome {
-                cause,
-                collided: step.info.collided,
-                episode_return: world.episode_return(),
-                steps: world.steps(),
-            });
+            return Ok(EpisodeOutcome::of_ended(world, cause, step.info.collided));
         }
     }
 }
@@ -269,8 +277,14 @@ impl<'a> EpisodeQueue<'a> {
             if running.is_empty() {
                 return Ok(done);
             }
-            let actions = policy.act_slots(&running)?;
             let stepped: Vec<usize> = running.iter().map(|&(k, _)| k).collect();
+            let actions = policy.act_slots(&running).with_context(|| {
+                let episodes: Vec<usize> = stepped
+                    .iter()
+                    .filter_map(|&k| slots[k].as_ref().map(|r| r.episode))
+                    .collect();
+                format!("episodes {episodes:?}")
+            })?;
             for (k, action) in stepped.into_iter().zip(actions) {
                 let r = slots[k].as_mut().expect("a running slot");
                 let step = r
@@ -283,12 +297,7 @@ impl<'a> EpisodeQueue<'a> {
                         let r = slots[k].take().expect("a running slot");
                         done.push((
                             r.episode,
-                            EpisodeOutcome {
-                                cause,
-                                collided: step.info.collided,
-                                episode_return: r.world.episode_return(),
-                                steps: r.world.steps(),
-                            },
+                            EpisodeOutcome::of_ended(&r.world, cause, step.info.collided),
                         ));
                         idle_worlds.push(r.world);
                         progress();
