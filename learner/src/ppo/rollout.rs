@@ -183,16 +183,18 @@ impl RolloutBuffer {
     }
 
     /// Node features and attention of the transitions `indices`, all graphs
-    /// of `n` nodes, for a batch.
-    fn gather_graphs(&self, indices: &[usize], n: usize, nodes: &mut Vec<f32>, attention: &mut Vec<f32>) {
-        nodes.clear();
-        attention.clear();
+    /// of `n` nodes, for a batch: two buffers of exactly their size, which
+    /// the batch then owns (growing them would copy and fault pages).
+    fn gather_graphs(&self, indices: &[usize], n: usize) -> (Vec<f32>, Vec<f32>) {
+        let mut nodes = Vec::with_capacity(indices.len() * n * NODE_FEATURES);
+        let mut attention = Vec::with_capacity(indices.len() * n * n);
         for &i in indices {
             debug_assert_eq!(self.graph_nodes[i], n);
             let (nf, na) = self.slot(i);
             nodes.extend_from_slice(&self.nodes[nf..nf + n * NODE_FEATURES]);
             attention.extend_from_slice(&self.attention[na..na + n * n]);
         }
+        (nodes, attention)
     }
 
     /// The minibatch of transitions `indices`: the graphs gathered by size,
@@ -228,30 +230,31 @@ impl RolloutBuffer {
         let advantages: Vec<f32> = order.iter().map(|&i| advantages[i]).collect();
         let normalized = normalize_advantages(&advantages);
         let share = order.len().div_ceil(parts.clamp(1, order.len().max(1))).max(1);
-        // Sized once for the largest graphs: growing them would copy and fault pages.
-        let n_max = rows_max_nodes(&order, &self.graph_nodes);
-        let mut nodes = Vec::with_capacity(share * n_max * NODE_FEATURES);
-        let mut attention = Vec::with_capacity(share * n_max * n_max);
-        let mut out = Vec::with_capacity(parts);
-        for (rows, adv) in order.chunks(share).zip(normalized.chunks(share)) {
-            // `order` is grouped by size, so each share is too.
-            let mut graphs = Vec::new();
-            for group in rows.chunk_by(|&a, &b| self.graph_nodes[a] == self.graph_nodes[b]) {
-                let n = self.graph_nodes[group[0]];
-                self.gather_graphs(group, n, &mut nodes, &mut attention);
-                graphs.push(GraphBatch::from_slices(&nodes, &attention, n)?);
-            }
-            let column = |v: Vec<f32>| Tensor::from_vec(v, rows.len(), &Device::Cpu);
-            let actions: Vec<f32> = rows.iter().flat_map(|&i| self.actions[i]).collect();
-            out.push(Minibatch {
-                graphs,
-                actions: Tensor::from_vec(actions, (rows.len(), ACTION_DIM), &Device::Cpu)?,
-                old_log_prob: column(rows.iter().map(|&i| self.log_probs[i]).collect())?,
-                advantages: column(adv.to_vec())?,
-                returns: column(rows.iter().map(|&i| returns[i]).collect())?,
-            });
+        order
+            .chunks(share)
+            .zip(normalized.chunks(share))
+            .map(|(rows, adv)| self.share(rows, adv, returns))
+            .collect()
+    }
+
+    /// One share of a minibatch: the transitions `rows` (grouped by graph
+    /// size) with their normalised advantages `adv`.
+    fn share(&self, rows: &[usize], adv: &[f32], returns: &[f32]) -> candle_core::Result<Minibatch> {
+        let mut graphs = Vec::new();
+        for group in rows.chunk_by(|&a, &b| self.graph_nodes[a] == self.graph_nodes[b]) {
+            let n = self.graph_nodes[group[0]];
+            let (nodes, attention) = self.gather_graphs(group, n);
+            graphs.push(GraphBatch::from_vecs(nodes, attention, n)?);
         }
-        Ok(out)
+        let column = |v: Vec<f32>| Tensor::from_vec(v, rows.len(), &Device::Cpu);
+        let actions: Vec<f32> = rows.iter().flat_map(|&i| self.actions[i]).collect();
+        Ok(Minibatch {
+            graphs,
+            actions: Tensor::from_vec(actions, (rows.len(), ACTION_DIM), &Device::Cpu)?,
+            old_log_prob: column(rows.iter().map(|&i| self.log_probs[i]).collect())?,
+            advantages: column(adv.to_vec())?,
+            returns: column(rows.iter().map(|&i| returns[i]).collect())?,
+        })
     }
 
     /// GAE advantages and returns (`advantages + values`) of every transition.
@@ -290,11 +293,6 @@ pub struct Minibatch {
     pub advantages: Tensor,
     /// Returns (advantages plus values), `[M]`.
     pub returns: Tensor,
-}
-
-/// The most nodes a graph of `rows` has.
-fn rows_max_nodes(rows: &[usize], graph_nodes: &[usize]) -> usize {
-    rows.iter().map(|&i| graph_nodes[i]).max().unwrap_or(0)
 }
 
 /// Advantages normalised within the minibatch: `(a - mean) / (std + 1e-8)`,
@@ -353,8 +351,7 @@ mod tests {
         t.nodes[4][0] = 2.5;
         t.attention[4][1] = 0.5;
         b.record_transition(0, &t).unwrap();
-        let (mut nodes, mut att) = (Vec::new(), Vec::new());
-        b.gather_graphs(&[0], 5, &mut nodes, &mut att);
+        let (nodes, att) = b.gather_graphs(&[0], 5);
         assert_eq!((nodes.len(), att.len()), (30, 25));
         assert_eq!((nodes[4 * 6], att[4 * 5 + 1]), (2.5, 0.5));
     }
