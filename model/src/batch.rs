@@ -74,7 +74,10 @@ mod tests {
         let copied = GraphBatch::from_slices(&nodes, &attention, 3).unwrap();
         let owned = GraphBatch::from_vecs(nodes.clone(), attention.clone(), 3).unwrap();
         assert_eq!((owned.len(), owned.n_nodes()), (2, 3));
-        for (a, b) in [(&copied.nodes, &owned.nodes), (&copied.attention, &owned.attention)] {
+        for (a, b) in [
+            (&copied.nodes, &owned.nodes),
+            (&copied.attention, &owned.attention),
+        ] {
             assert_eq!(a.dims(), b.dims());
             let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             assert_eq!(flat(a), flat(b));
