@@ -320,7 +320,7 @@ fn single(obs: &GraphObservation) -> anyhow::Result<GraphBatch> {
     let n = obs.n_nodes();
     let (mut nodes, mut att) = (vec![0.0; n * NODE_FEATURES], vec![0.0; n * n]);
     obs.write_compact(&mut nodes, &mut att);
-    Ok(GraphBatch::from_slices(&nodes, &att, n)?)
+    Ok(GraphBatch::from_vecs(nodes, att, n)?)
 }
 
 #[cfg(test)]
