@@ -8,7 +8,9 @@
 # metrics.csv, final checkpoint (final.safetensors) and evaluations
 # (transfer.json with the deterministic policy, transfer-sample.json with
 # sampled actions, as `actor eval --json` prints them; 500 episodes an
-# obstacle count, on the same scenes as APF's apf.json): what is committed.
+# obstacle count, on the same scenes as APF's apf.json), and recheck.json and
+# recheck-sample.json (the 7-obstacle rows again on other scenes, evaluation
+# seed 1): what is committed.
 #
 #   scripts/reproduce.sh [--quick] [--seeds K] [--models LIST] [--out DIR]
 #                        [--budget ITERATIONS] [--jobs J] [--study-seeds K] [--no-studies]
@@ -129,7 +131,7 @@ run_one() {
     cp "$dir/config.toml" "$done_dir/config.toml"
     cp "$dir/checkpoints/latest.safetensors" "$done_dir/final.safetensors"
     cp "$runs/$name.json" "$done_dir/info.json"
-    rm -f "$done_dir/transfer.json" "$done_dir/transfer-sample.json"
+    rm -f "$done_dir"/transfer*.json "$done_dir"/recheck*.json
     say "$name: trained ($(tail -n 1 "$dir/metrics.csv" | cut -d, -f1) iterations)"
   fi
   local counts="3,5,7,9,11,13"
@@ -146,7 +148,17 @@ run_one() {
       || { say "evaluating $name ($mode) failed; see $log"; return 1; }
     mv "$file.tmp" "$file"
   done
-  say "$name: evaluated ($episodes episodes a count, mean and sample)"
+  # recheck.json, recheck-sample.json: the 7-obstacle rows on other scenes.
+  for mode in mean sample; do
+    file="$done_dir/recheck.json"
+    [ "$mode" = sample ] && file="$done_dir/recheck-sample.json"
+    grep -q "\"episodes\": $episodes," "$file" 2>/dev/null && continue
+    "$bin/actor" eval --policy "$done_dir/final.safetensors" --obstacles 7 --mode "$mode" --seed 1 \
+      --episodes "$episodes" --json > "$file.tmp" 2>> "$log" \
+      || { say "rechecking $name ($mode) failed; see $log"; return 1; }
+    mv "$file.tmp" "$file"
+  done
+  say "$name: evaluated ($episodes episodes a count, mean and sample; rechecked at 7 on other scenes)"
 }
 export -f run_one say last_iteration config_iterations finished train_to
 export runs exp bin budget episodes

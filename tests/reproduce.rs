@@ -31,6 +31,7 @@ fn reproduce_quick_writes_a_complete_results_file_into_its_folder_only() {
         "| APF (no learning) |",
         "### sampled actions",
         "### Every seed at 7 obstacles",
+        "on other scenes (seed 1): deterministic / sampled",
         "no claim either way",
         "## The FAM ablation",
         "## The readout",

@@ -8,6 +8,10 @@
 //! `metrics.csv` (the run's), `transfer.json` (`actor eval --json`, the
 //! deterministic policy) and, where it was evaluated so, `transfer-sample.json`
 //! (`--mode sample`); `apf.json` holds the APF baseline's evaluation.
+//! `recheck.json` and `recheck-sample.json`, where present, evaluate the
+//! final checkpoint again at 7 obstacles on other scenes (evaluation seed
+//! 1), so that the table shows whether each row holds on scenes it was not
+//! measured on.
 //!
 //! Methods are compared over seeds, as Agarwal et al. (2021) recommend: each
 //! cell is the mean over seeds with its bootstrap 95% interval and the
@@ -86,6 +90,8 @@ struct Experiment {
     sampled: Option<Transfer>,
     /// Episodes per obstacle count of the deterministic evaluation.
     episodes: Option<usize>,
+    /// The 7-obstacle row again on other scenes, deterministic and sampled.
+    recheck: [Option<Evaluated>; 2],
 }
 
 /// The paper's name of a model (`configs/paper.toml`'s `model.kind`).
@@ -277,12 +283,20 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         } else {
             None
         };
+        let recheck = ["recheck.json", "recheck-sample.json"].map(|file| {
+            let file = path.join(file);
+            file.exists()
+                .then(|| read_transfer(&file).map(|t| t.get(&7).copied()))
+                .transpose()
+        });
+        let [det, sam] = recheck;
         experiments.push(Experiment {
             info,
             metrics,
             deterministic,
             sampled,
             episodes: episodes_evaluated(&path.join("transfer.json")),
+            recheck: [det?.flatten(), sam?.flatten()],
         });
     }
     anyhow::ensure!(!experiments.is_empty(), "no experiment in {}", dir.display());
@@ -530,11 +544,24 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         "Each run's final checkpoint (none picked), {episodes} episodes, with the Wilson 95% interval of its success \
          rate.\n"
     )?;
-    writeln!(
-        md,
-        "| model | seed | deterministic | sampled | training success (last 100 episodes) | wall time | trained by |"
-    )?;
-    writeln!(md, "|---|---:|---:|---:|---:|---:|---|")?;
+    let rechecked = experiments.iter().any(|e| e.recheck.iter().any(Option::is_some));
+    if rechecked {
+        writeln!(
+            md,
+            "| model | seed | deterministic | sampled | on other scenes (seed 1): deterministic / sampled | training \
+             success (last 100 episodes) | wall time | trained by |"
+        )?;
+        writeln!(md, "|---|---:|---:|---:|---:|---:|---:|---|")?;
+    } else {
+        writeln!(
+            md,
+            "| model | seed | deterministic | sampled | training success (last 100 episodes) | wall time | trained by |"
+        )?;
+        writeln!(md, "|---|---:|---:|---:|---:|---:|---|")?;
+    }
+    // (inside, checked) over every recheck against its row's interval.
+    let mut inside = (0, 0);
+    let mut outside_rows = Vec::new();
     let with_wilson = |e: Option<&Evaluated>| {
         e.map_or("n/a".into(), |e| {
             if e.success_ci[0].is_nan() {
@@ -551,13 +578,41 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
     };
     for m in &models {
         for e in &groups[*m] {
+            let rows = [
+                e.deterministic.get(&7),
+                e.sampled.as_ref().and_then(|t| t.get(&7)),
+            ];
+            let mut again = String::new();
+            if rechecked {
+                let cells: Vec<String> = rows
+                    .iter()
+                    .zip(&e.recheck)
+                    .zip(["deterministic", "sampled"])
+                    .map(|((row, re), mode)| match (row, re) {
+                        (Some(row), Some(re)) if !row.success_ci[0].is_nan() => {
+                            let holds = (row.success_ci[0]..=row.success_ci[1]).contains(&re.success);
+                            inside.1 += 1;
+                            if holds {
+                                inside.0 += 1;
+                                format!("{:.1}%", 100.0 * re.success)
+                            } else {
+                                outside_rows.push(format!("{} seed {} ({mode})", paper_name(m), e.info.seed));
+                                format!("{:.1}% (outside)", 100.0 * re.success)
+                            }
+                        }
+                        (_, Some(re)) => format!("{:.1}%", 100.0 * re.success),
+                        _ => "-".into(),
+                    })
+                    .collect();
+                again = format!(" {} |", cells.join(" / "));
+            }
             writeln!(
                 md,
-                "| {} | {} | {} | {} | {:.0}% | {:.0} s | {} |",
+                "| {} | {} | {} | {} |{again} {:.0}% | {:.0} s | {} |",
                 paper_name(m),
                 e.info.seed,
-                with_wilson(e.deterministic.get(&7)),
-                with_wilson(e.sampled.as_ref().and_then(|t| t.get(&7))),
+                with_wilson(rows[0]),
+                with_wilson(rows[1]),
                 100.0 * e.metrics.last("success_rate"),
                 e.metrics.last("wall_s"),
                 e.info.trained_by.as_deref().unwrap_or("-")
@@ -565,6 +620,30 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         }
     }
     writeln!(md)?;
+    if inside.1 > 0 {
+        write!(
+            md,
+            "On other scenes (evaluation seed 1, {episodes} episodes each), {} of {} rows fall inside their \
+             row's 95% interval",
+            inside.0, inside.1
+        )?;
+        match outside_rows.is_empty() {
+            true => writeln!(md, ".\n")?,
+            false => writeln!(md, "; outside: {}.\n", outside_rows.join(", "))?,
+        }
+    }
+    writeln!(
+        md,
+        "To check a row on scenes it was not measured on: `actor eval --policy {dir}/<run>/final.safetensors \
+         --obstacles 7 --episodes {episodes} --seed 1` (and `--mode sample` for the sampled column; the checkpoint \
+         carries its config); `scripts/reproduce.sh` writes it as the run's `recheck.json` and \
+         `recheck-sample.json`, the column \"on other scenes\" above. Evaluation seed 1 plays other scenes than \
+         seed 0, which gave the rows, and none that training (its own seed stream) or validation (scene seed \
+         1000) played. Two independent evaluations of {episodes} episodes \
+         land more than one 95% interval's half-width apart about one time in six, so a few rows of a table \
+         this size are expected outside.\n",
+        dir = dir.display()
+    )?;
     if let Ok(text) = std::fs::read_to_string(dir.join("apf.json")) {
         write_apf_outcomes(&mut md, &serde_json::from_str(&text)?)?;
     }
@@ -1122,6 +1201,29 @@ mod tests {
             "FAM-HGNN against APF at 7 obstacles: FAM-HGNN is ahead of APF, as the paper finds",
             "| APF (no learning) | - |",
             "| 20 s | c0ffee3 |",
+        ] {
+            assert!(md.contains(needle), "no `{needle}` in:\n{md}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_recheck_on_other_scenes_is_shown_against_its_rows_interval() {
+        let dir = study("recheck");
+        let run = dir.join("fam-hgnn-s0");
+        // The row is 90% [86, 94] in both modes: 91% lies inside, 80% outside.
+        for (file, s) in [("recheck.json", 0.91), ("recheck-sample.json", 0.80)] {
+            let v = serde_json::json!({"mode": "mean", "seed": 1, "rows": [
+                {"obstacles": 7, "episodes": 500, "success_rate": s, "mean_return": 1.0, "success_ci": [s - 0.03, s + 0.03]}
+            ]});
+            std::fs::write(run.join(file), v.to_string()).unwrap();
+        }
+        let md = report(&dir);
+        for needle in [
+            "on other scenes (seed 1): deterministic / sampled",
+            "| 91.0% / 80.0% (outside) |",
+            "1 of 2 rows fall inside their row's 95% interval; outside: FAM-HGNN seed 0 (sampled).",
+            "| FAM-HGNN | 1 | 92.0% [88.0, 96.0] | 92.0% [88.0, 96.0] | - / - |",
         ] {
             assert!(md.contains(needle), "no `{needle}` in:\n{md}");
         }
