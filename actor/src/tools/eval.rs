@@ -79,7 +79,19 @@ pub fn wilson_interval(successes: usize, n: usize) -> [f64; 2] {
     let denom = 1.0 + Z * Z / n;
     let centre = (p + Z * Z / (2.0 * n)) / denom;
     let half = Z * (p * (1.0 - p) / n + Z * Z / (4.0 * n * n)).sqrt() / denom;
-    [(centre - half).max(0.0), (centre + half).min(1.0)]
+    // At no success (or all) the bound is 0 (or 1) exactly; the formula
+    // leaves a rounding error there, which would put the rate itself outside.
+    let lo = if successes == 0 {
+        0.0
+    } else {
+        (centre - half).max(0.0)
+    };
+    let hi = if successes as f64 == n {
+        1.0
+    } else {
+        (centre + half).min(1.0)
+    };
+    [lo, hi]
 }
 
 impl EvalRow {
@@ -342,6 +354,9 @@ mod tests {
         assert!(close(wilson_interval(0, 10), [0.0, 0.277_532_799_862_889_2]));
         assert!(close(wilson_interval(10, 10), [0.722_467_200_137_110_7, 1.0]));
         assert_eq!(wilson_interval(0, 0), [0.0, 1.0]);
+        // Exactly, not within rounding: a rate of 0 (or 1) lies inside its interval.
+        assert_eq!(wilson_interval(0, 500)[0], 0.0);
+        assert_eq!(wilson_interval(500, 500)[1], 1.0);
     }
 
     #[test]

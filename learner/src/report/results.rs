@@ -590,7 +590,10 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
                     .zip(["deterministic", "sampled"])
                     .map(|((row, re), mode)| match (row, re) {
                         (Some(row), Some(re)) if !row.success_ci[0].is_nan() => {
-                            let holds = (row.success_ci[0]..=row.success_ci[1]).contains(&re.success);
+                            // With a rounding allowance: evaluations before the exact ends of
+                            // `wilson_interval` put the lower bound of a rate of 0 at about 1e-19.
+                            let holds =
+                                (row.success_ci[0] - 1e-9..=row.success_ci[1] + 1e-9).contains(&re.success);
                             inside.1 += 1;
                             if holds {
                                 inside.0 += 1;
