@@ -130,6 +130,17 @@ pub fn probability_of_improvement_ci(x: &[Vec<f64>], y: &[Vec<f64>]) -> (f64, (f
     (average(x, y), ci)
 }
 
+/// Whether two success rates, of `n1` and `n2` episodes, differ at the 5%
+/// level: the two-proportion z-test with the pooled rate. Rates that are
+/// both 0 (or both 1) do not differ.
+pub fn rates_differ(p1: f64, n1: u64, p2: f64, n2: u64) -> bool {
+    const Z: f64 = 1.959_963_984_540_054;
+    let (n1, n2) = (n1 as f64, n2 as f64);
+    let pooled = (p1 * n1 + p2 * n2) / (n1 + n2);
+    let se = (pooled * (1.0 - pooled) * (1.0 / n1 + 1.0 / n2)).sqrt();
+    se > 0.0 && ((p1 - p2) / se).abs() > Z
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -192,6 +203,18 @@ mod tests {
         // beats 0.5: 5 of 9.
         assert!((p - (1.0 + 5.0 / 9.0) / 2.0).abs() < 1e-12, "{p}");
         assert!(lo <= p && p <= hi && hi <= 1.0, "[{lo}, {hi}]");
+    }
+
+    #[test]
+    fn two_rates_differ_where_the_z_test_says_so() {
+        // 5.8% against 9.6% of 500: z = 2.25 (by hand: pooled 7.7%, se 1.686 points).
+        assert!(rates_differ(0.058, 500, 0.096, 500));
+        // 65.4% against 64.2%: z = 0.40.
+        assert!(!rates_differ(0.654, 500, 0.642, 500));
+        // 56.2% against 62.6%: z = 2.06, just beyond 1.96.
+        assert!(rates_differ(0.562, 500, 0.626, 500));
+        assert!(!rates_differ(0.0, 500, 0.0, 500));
+        assert!(!rates_differ(1.0, 500, 1.0, 1000));
     }
 
     #[test]

@@ -29,7 +29,7 @@ use serde::Deserialize;
 
 use crate::report::evaluation::read_rows;
 use crate::report::plot::PALETTE;
-use crate::stats::{iqm, mean, mean_ci, probability_of_improvement_ci};
+use crate::stats::{iqm, mean, mean_ci, probability_of_improvement_ci, rates_differ};
 use crate::train::metrics::MetricsTable;
 
 /// What `scripts/reproduce.sh` wrote about an experiment.
@@ -58,6 +58,7 @@ struct Evaluated {
     /// evaluation did not record it).
     success_ci: [f64; 2],
     mean_return: f64,
+    episodes: u64,
 }
 
 /// obstacles -> that count's evaluation.
@@ -246,10 +247,27 @@ fn read_transfer(path: &Path) -> anyhow::Result<Transfer> {
                 success: r.success,
                 success_ci: r.success_ci,
                 mean_return: r.mean_return,
+                episodes: r.episodes,
             };
             (r.obstacles, evaluated)
         })
         .collect())
+}
+
+/// How a recheck on other scenes compares with its row: whether it lies
+/// inside the row's Wilson interval, and whether the two rates differ at
+/// the 5% level. `None` for a row without an interval (older evaluations).
+fn recheck_verdict(row: &Evaluated, re: &Evaluated) -> Option<(bool, bool)> {
+    if row.success_ci[0].is_nan() {
+        return None;
+    }
+    // With a rounding allowance: evaluations before the exact ends of
+    // `wilson_interval` put the lower bound of a rate of 0 at about 1e-19.
+    let inside = (row.success_ci[0] - 1e-9..=row.success_ci[1] + 1e-9).contains(&re.success);
+    Some((
+        inside,
+        rates_differ(row.success, row.episodes, re.success, re.episodes),
+    ))
 }
 
 /// Writes `out` and its plots (into `plots`) from the experiments in `dir`.
@@ -562,6 +580,8 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
     // (inside, checked) over every recheck against its row's interval.
     let mut inside = (0, 0);
     let mut outside_rows = Vec::new();
+    // Rows whose recheck differs from them at the 5% level.
+    let mut differing = Vec::new();
     let with_wilson = |e: Option<&Evaluated>| {
         e.map_or("n/a".into(), |e| {
             if e.success_ci[0].is_nan() {
@@ -589,20 +609,23 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
                     .zip(&e.recheck)
                     .zip(["deterministic", "sampled"])
                     .map(|((row, re), mode)| match (row, re) {
-                        (Some(row), Some(re)) if !row.success_ci[0].is_nan() => {
-                            // With a rounding allowance: evaluations before the exact ends of
-                            // `wilson_interval` put the lower bound of a rate of 0 at about 1e-19.
-                            let holds =
-                                (row.success_ci[0] - 1e-9..=row.success_ci[1] + 1e-9).contains(&re.success);
-                            inside.1 += 1;
-                            if holds {
-                                inside.0 += 1;
-                                format!("{:.1}%", 100.0 * re.success)
-                            } else {
-                                outside_rows.push(format!("{} seed {} ({mode})", paper_name(m), e.info.seed));
-                                format!("{:.1}% (outside)", 100.0 * re.success)
+                        (Some(row), Some(re)) => match recheck_verdict(row, re) {
+                            Some((holds, differs)) => {
+                                inside.1 += 1;
+                                let name = format!("{} seed {} ({mode})", paper_name(m), e.info.seed);
+                                if differs {
+                                    differing.push(name.clone());
+                                }
+                                if holds {
+                                    inside.0 += 1;
+                                    format!("{:.1}%", 100.0 * re.success)
+                                } else {
+                                    outside_rows.push(name);
+                                    format!("{:.1}% (outside)", 100.0 * re.success)
+                                }
                             }
-                        }
+                            None => format!("{:.1}%", 100.0 * re.success),
+                        },
                         (_, Some(re)) => format!("{:.1}%", 100.0 * re.success),
                         _ => "-".into(),
                     })
@@ -630,10 +653,54 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
              row's 95% interval",
             inside.0, inside.1
         )?;
-        match outside_rows.is_empty() {
-            true => writeln!(md, ".\n")?,
-            false => writeln!(md, "; outside: {}.\n", outside_rows.join(", "))?,
+        if !outside_rows.is_empty() {
+            write!(md, " (outside: {})", outside_rows.join(", "))?;
         }
+        write!(
+            md,
+            ". A two-proportion z-test at the 5% level, which finds a difference one time in twenty by chance, \
+             finds one in {} of {}",
+            differing.len(),
+            inside.1
+        )?;
+        match differing.is_empty() {
+            true => write!(md, ".")?,
+            false => write!(md, ": {}.", differing.join(", "))?,
+        }
+        // The studies' runs (readout, head sizes, mixed sizes), rechecked alike.
+        let (mut held, mut differ, mut checked) = (0, Vec::new(), 0);
+        for e in experiments
+            .iter()
+            .filter(|e| !models.contains(&e.group().as_str()))
+        {
+            let rows = [
+                e.deterministic.get(&7),
+                e.sampled.as_ref().and_then(|t| t.get(&7)),
+            ];
+            for ((row, re), mode) in rows.iter().zip(&e.recheck).zip(["deterministic", "sampled"]) {
+                if let (Some(row), Some(re)) = (row, re) {
+                    if let Some((holds, differs)) = recheck_verdict(row, re) {
+                        checked += 1;
+                        held += usize::from(holds);
+                        if differs {
+                            differ.push(format!("{} ({mode})", e.info.name));
+                        }
+                    }
+                }
+            }
+        }
+        if checked > 0 {
+            write!(
+                md,
+                " The studies' runs below, rechecked alike: {held} of {checked} inside, a difference in {}",
+                differ.len()
+            )?;
+            match differ.is_empty() {
+                true => write!(md, ".")?,
+                false => write!(md, " ({}).", differ.join(", "))?,
+            }
+        }
+        writeln!(md, "\n")?;
     }
     writeln!(
         md,
@@ -1225,7 +1292,8 @@ mod tests {
         for needle in [
             "on other scenes (seed 1): deterministic / sampled",
             "| 91.0% / 80.0% (outside) |",
-            "1 of 2 rows fall inside their row's 95% interval; outside: FAM-HGNN seed 0 (sampled).",
+            "1 of 2 rows fall inside their row's 95% interval (outside: FAM-HGNN seed 0 (sampled)). A two-proportion z-test",
+            "finds one in 1 of 2: FAM-HGNN seed 0 (sampled).",
             "| FAM-HGNN | 1 | 92.0% [88.0, 96.0] | 92.0% [88.0, 96.0] | - / - |",
         ] {
             assert!(md.contains(needle), "no `{needle}` in:\n{md}");
