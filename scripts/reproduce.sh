@@ -136,27 +136,22 @@ run_one() {
   fi
   local counts="3,5,7,9,11,13"
   grep -q '"model": "mlp"' "$done_dir/info.json" && counts="7"
-  # transfer.json: the deterministic policy; transfer-sample.json: sampled actions.
-  local mode file
-  for mode in mean sample; do
-    file="$done_dir/transfer.json"
-    [ "$mode" = sample ] && file="$done_dir/transfer-sample.json"
-    # An evaluation of another episode count is redone.
-    grep -q "\"episodes\": $episodes," "$file" 2>/dev/null && continue
-    "$bin/actor" eval --policy "$done_dir/final.safetensors" --obstacles "$counts" --mode "$mode" \
-      --episodes "$episodes" --json > "$file.tmp" 2>> "$log" \
-      || { say "evaluating $name ($mode) failed; see $log"; return 1; }
-    mv "$file.tmp" "$file"
-  done
-  # recheck.json, recheck-sample.json: the 7-obstacle rows on other scenes.
-  for mode in mean sample; do
-    file="$done_dir/recheck.json"
-    [ "$mode" = sample ] && file="$done_dir/recheck-sample.json"
-    grep -q "\"episodes\": $episodes," "$file" 2>/dev/null && continue
-    "$bin/actor" eval --policy "$done_dir/final.safetensors" --obstacles 7 --mode "$mode" --seed 1 \
-      --episodes "$episodes" --json > "$file.tmp" 2>> "$log" \
-      || { say "rechecking $name ($mode) failed; see $log"; return 1; }
-    mv "$file.tmp" "$file"
+  # transfer.json: the deterministic policy at every count; transfer-sample.json:
+  # sampled actions. recheck.json, recheck-sample.json: the 7-obstacle rows
+  # again on other scenes (evaluation seed 1).
+  local what prefix obstacles seed mode file
+  for what in "transfer $counts 0" "recheck 7 1"; do
+    read -r prefix obstacles seed <<< "$what"
+    for mode in mean sample; do
+      file="$done_dir/$prefix.json"
+      [ "$mode" = sample ] && file="$done_dir/$prefix-sample.json"
+      # An evaluation of another episode count is redone.
+      grep -q "\"episodes\": $episodes," "$file" 2>/dev/null && continue
+      "$bin/actor" eval --policy "$done_dir/final.safetensors" --obstacles "$obstacles" --mode "$mode" \
+        --seed "$seed" --episodes "$episodes" --json > "$file.tmp" 2>> "$log" \
+        || { say "evaluating $name ($prefix, $mode) failed; see $log"; return 1; }
+      mv "$file.tmp" "$file"
+    done
   done
   say "$name: evaluated ($episodes episodes a count, mean and sample; rechecked at 7 on other scenes)"
 }

@@ -254,6 +254,48 @@ fn read_transfer(path: &Path) -> anyhow::Result<Transfer> {
         .collect())
 }
 
+impl Experiment {
+    /// The 7-obstacle rows, deterministic and sampled, beside their
+    /// rechecks on other scenes.
+    fn rows_at_seven(&self) -> [(&'static str, Option<&Evaluated>, Option<&Evaluated>); 2] {
+        [
+            (
+                "deterministic",
+                self.deterministic.get(&7),
+                self.recheck[0].as_ref(),
+            ),
+            (
+                "sampled",
+                self.sampled.as_ref().and_then(|t| t.get(&7)),
+                self.recheck[1].as_ref(),
+            ),
+        ]
+    }
+}
+
+/// Rechecks counted against their rows: how many were compared, which fell
+/// outside the row's interval, and which differ from it at the 5% level.
+#[derive(Default)]
+struct RecheckTally {
+    checked: usize,
+    outside: Vec<String>,
+    differing: Vec<String>,
+}
+
+impl RecheckTally {
+    /// Counts one recheck of the row `name`; whether it lies inside.
+    fn add(&mut self, name: String, (inside, differs): (bool, bool)) -> bool {
+        self.checked += 1;
+        if differs {
+            self.differing.push(name.clone());
+        }
+        if !inside {
+            self.outside.push(name);
+        }
+        inside
+    }
+}
+
 /// How a recheck on other scenes compares with its row: whether it lies
 /// inside the row's Wilson interval, and whether the two rates differ at
 /// the 5% level. `None` for a row without an interval (older evaluations).
@@ -301,20 +343,24 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         } else {
             None
         };
-        let recheck = ["recheck.json", "recheck-sample.json"].map(|file| {
+        let read_recheck = |file: &str| -> anyhow::Result<Option<Evaluated>> {
             let file = path.join(file);
-            file.exists()
-                .then(|| read_transfer(&file).map(|t| t.get(&7).copied()))
-                .transpose()
-        });
-        let [det, sam] = recheck;
+            Ok(match file.exists() {
+                true => read_transfer(&file)?.get(&7).copied(),
+                false => None,
+            })
+        };
+        let recheck = [
+            read_recheck("recheck.json")?,
+            read_recheck("recheck-sample.json")?,
+        ];
         experiments.push(Experiment {
             info,
             metrics,
             deterministic,
             sampled,
             episodes: episodes_evaluated(&path.join("transfer.json")),
-            recheck: [det?.flatten(), sam?.flatten()],
+            recheck,
         });
     }
     anyhow::ensure!(!experiments.is_empty(), "no experiment in {}", dir.display());
@@ -577,11 +623,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         )?;
         writeln!(md, "|---|---:|---:|---:|---:|---:|---|")?;
     }
-    // (inside, checked) over every recheck against its row's interval.
-    let mut inside = (0, 0);
-    let mut outside_rows = Vec::new();
-    // Rows whose recheck differs from them at the 5% level.
-    let mut differing = Vec::new();
+    let mut tally = RecheckTally::default();
     let with_wilson = |e: Option<&Evaluated>| {
         e.map_or("n/a".into(), |e| {
             if e.success_ci[0].is_nan() {
@@ -598,36 +640,19 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
     };
     for m in &models {
         for e in &groups[*m] {
-            let rows = [
-                e.deterministic.get(&7),
-                e.sampled.as_ref().and_then(|t| t.get(&7)),
-            ];
+            let rows = e.rows_at_seven();
             let mut again = String::new();
             if rechecked {
                 let cells: Vec<String> = rows
                     .iter()
-                    .zip(&e.recheck)
-                    .zip(["deterministic", "sampled"])
-                    .map(|((row, re), mode)| match (row, re) {
-                        (Some(row), Some(re)) => match recheck_verdict(row, re) {
-                            Some((holds, differs)) => {
-                                inside.1 += 1;
-                                let name = format!("{} seed {} ({mode})", paper_name(m), e.info.seed);
-                                if differs {
-                                    differing.push(name.clone());
-                                }
-                                if holds {
-                                    inside.0 += 1;
-                                    format!("{:.1}%", 100.0 * re.success)
-                                } else {
-                                    outside_rows.push(name);
-                                    format!("{:.1}% (outside)", 100.0 * re.success)
-                                }
-                            }
-                            None => format!("{:.1}%", 100.0 * re.success),
-                        },
-                        (_, Some(re)) => format!("{:.1}%", 100.0 * re.success),
-                        _ => "-".into(),
+                    .map(|&(mode, row, re)| {
+                        let Some(re) = re else { return "-".into() };
+                        let verdict = row.and_then(|row| recheck_verdict(row, re));
+                        let name = format!("{} seed {} ({mode})", paper_name(m), e.info.seed);
+                        match verdict.map(|v| tally.add(name, v)) {
+                            Some(false) => format!("{:.1}% (outside)", 100.0 * re.success),
+                            _ => format!("{:.1}%", 100.0 * re.success),
+                        }
                     })
                     .collect();
                 again = format!(" {} |", cells.join(" / "));
@@ -637,8 +662,8 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
                 "| {} | {} | {} | {} |{again} {:.0}% | {:.0} s | {} |",
                 paper_name(m),
                 e.info.seed,
-                with_wilson(rows[0]),
-                with_wilson(rows[1]),
+                with_wilson(rows[0].1),
+                with_wilson(rows[1].1),
                 100.0 * e.metrics.last("success_rate"),
                 e.metrics.last("wall_s"),
                 e.info.trained_by.as_deref().unwrap_or("-")
@@ -646,58 +671,52 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         }
     }
     writeln!(md)?;
-    if inside.1 > 0 {
+    if tally.checked > 0 {
+        let t = &tally;
         write!(
             md,
             "On other scenes (evaluation seed 1, {episodes} episodes each), {} of {} rows fall inside their \
              row's 95% interval",
-            inside.0, inside.1
+            t.checked - t.outside.len(),
+            t.checked
         )?;
-        if !outside_rows.is_empty() {
-            write!(md, " (outside: {})", outside_rows.join(", "))?;
+        if !t.outside.is_empty() {
+            write!(md, " (outside: {})", t.outside.join(", "))?;
         }
         write!(
             md,
             ". A two-proportion z-test at the 5% level, which finds a difference one time in twenty by chance, \
              finds one in {} of {}",
-            differing.len(),
-            inside.1
+            t.differing.len(),
+            t.checked
         )?;
-        match differing.is_empty() {
+        match t.differing.is_empty() {
             true => write!(md, ".")?,
-            false => write!(md, ": {}.", differing.join(", "))?,
+            false => write!(md, ": {}.", t.differing.join(", "))?,
         }
         // The studies' runs (readout, head sizes, mixed sizes), rechecked alike.
-        let (mut held, mut differ, mut checked) = (0, Vec::new(), 0);
+        let mut studies = RecheckTally::default();
         for e in experiments
             .iter()
             .filter(|e| !models.contains(&e.group().as_str()))
         {
-            let rows = [
-                e.deterministic.get(&7),
-                e.sampled.as_ref().and_then(|t| t.get(&7)),
-            ];
-            for ((row, re), mode) in rows.iter().zip(&e.recheck).zip(["deterministic", "sampled"]) {
-                if let (Some(row), Some(re)) = (row, re) {
-                    if let Some((holds, differs)) = recheck_verdict(row, re) {
-                        checked += 1;
-                        held += usize::from(holds);
-                        if differs {
-                            differ.push(format!("{} ({mode})", e.info.name));
-                        }
-                    }
+            for (mode, row, re) in e.rows_at_seven() {
+                if let Some(verdict) = row.zip(re).and_then(|(row, re)| recheck_verdict(row, re)) {
+                    studies.add(format!("{} ({mode})", e.info.name), verdict);
                 }
             }
         }
-        if checked > 0 {
+        if studies.checked > 0 {
             write!(
                 md,
-                " The studies' runs below, rechecked alike: {held} of {checked} inside, a difference in {}",
-                differ.len()
+                " The studies' runs below, rechecked alike: {} of {} inside, a difference in {}",
+                studies.checked - studies.outside.len(),
+                studies.checked,
+                studies.differing.len()
             )?;
-            match differ.is_empty() {
+            match studies.differing.is_empty() {
                 true => write!(md, ".")?,
-                false => write!(md, " ({}).", differ.join(", "))?,
+                false => write!(md, " ({}).", studies.differing.join(", "))?,
             }
         }
         writeln!(md, "\n")?;
