@@ -61,3 +61,34 @@ set_key() {
     printf '\n[%s]\n%s = %s\n' "$table" "$key" "$value" >> "$file"
   fi
 }
+
+# What a stopped run resumes from (`learner train --resume`). save_unfinished
+# keeps it beside the finished runs, so that a later session on another
+# machine goes on from a commit of it instead of from iteration 0.
+resume_files="config.toml metrics.csv validation.csv checkpoints/latest.safetensors checkpoints/best.safetensors"
+
+# save_unfinished RUN_DIR DEST: RUN_DIR's resumable state copied into DEST,
+# replacing what DEST held (nothing where RUN_DIR has no checkpoint yet).
+save_unfinished() {
+  local from="$1" to="$2" f
+  [ -f "$from/checkpoints/latest.safetensors" ] || return 0
+  rm -rf "$to.tmp"
+  mkdir -p "$to.tmp/checkpoints"
+  for f in $resume_files; do
+    if [ -f "$from/$f" ]; then cp "$from/$f" "$to.tmp/$f"; fi
+  done
+  rm -rf "$to"
+  mv "$to.tmp" "$to"
+}
+
+# restore_unfinished SAVED RUN_DIR: RUN_DIR takes the state save_unfinished
+# left in SAVED where that got further than RUN_DIR (which a fresh machine
+# does not have at all).
+restore_unfinished() {
+  local saved="$1" dir="$2"
+  [ -f "$saved/checkpoints/latest.safetensors" ] || return 0
+  [ "$(last_iteration "$saved")" -gt "$(last_iteration "$dir")" ] || return 0
+  rm -rf "$dir"
+  mkdir -p "$dir"
+  cp -r "$saved/." "$dir/"
+}

@@ -10,12 +10,14 @@
 # sampled actions, as `actor eval --json` prints them; 500 episodes an
 # obstacle count, on the same scenes as APF's apf.json), and recheck.json and
 # recheck-sample.json (the 7-obstacle rows again on other scenes, evaluation
-# seed 1): what is committed.
+# seed 1): what is committed. A run stopped short (a signal, a session's end)
+# leaves its resumable state in results/experiments/<name>/unfinished/:
+# committed too, it lets the next session on another machine go on from there.
 #
 #   scripts/reproduce.sh [--quick] [--seeds K] [--models LIST] [--out DIR]
 #                        [--budget ITERATIONS] [--jobs J] [--study-seeds K] [--no-studies]
 #
-#   --quick          a short check (1 seed, 2 short iterations, 10 episodes), minutes
+#   --quick          a short check (1 seed, 2 short iterations unless --budget, 10 episodes), minutes
 #   --seeds K        seeds per model (default 2)
 #   --models LIST    comma-separated models (default: all eight; see configs/paper.toml)
 #   --out DIR        where RESULTS.md, results/ and runs/ go (default: the repository)
@@ -30,7 +32,7 @@ quick=0
 seeds=2
 models="fam-hgnn,hgnn,rgcn,fam-rgcn,gcn,fam-gcn,gat,mlp"
 out="$root"
-budget=300
+budget=
 jobs="$(nproc)"
 studies=1
 study_seeds=3
@@ -48,12 +50,16 @@ while [ $# -gt 0 ]; do
     *) echo "reproduce.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
   esac
 done
+# The paper's 300 iterations, or two short ones for --quick, unless --budget says.
+if [ -z "$budget" ]; then
+  if [ "$quick" = 1 ]; then budget=2; else budget=300; fi
+fi
 for v in "$seeds" "$budget" "$jobs" "$study_seeds"; do
   case "$v" in ''|*[!0-9]*|0) echo "reproduce.sh: --seeds, --budget, --jobs and --study-seeds must be positive numbers" >&2; exit 2 ;; esac
 done
 episodes=500
 if [ "$quick" = 1 ]; then
-  seeds=1 study_seeds=1 budget=2 episodes=10
+  seeds=1 study_seeds=1 episodes=10
 fi
 mkdir -p "$out"
 out="$(cd "$out" && pwd)"
@@ -124,14 +130,21 @@ run_one() {
   if finished "$done_dir" "$budget" && grep -q "\"budget\": $budget," "$done_dir/info.json" 2>/dev/null; then
     say "$name: trained before ($budget iterations, $done_dir)"
   else
-    train_to "$bin" "$dir" "$runs/$name.toml" "$budget" "$log" \
-      || { say "training $name did not finish; see $log"; return 1; }
+    # A run stopped in an earlier session goes on from the state it left.
+    restore_unfinished "$done_dir/unfinished" "$dir"
+    if ! train_to "$bin" "$dir" "$runs/$name.toml" "$budget" "$log"; then
+      save_unfinished "$dir" "$done_dir/unfinished"
+      say "training $name did not finish (iteration $(last_iteration "$dir") of $budget; see $log);" \
+        "a rerun resumes it, here or from a commit of $done_dir/unfinished"
+      return 1
+    fi
     mkdir -p "$done_dir"
     cp "$dir/metrics.csv" "$done_dir/metrics.csv"
     cp "$dir/config.toml" "$done_dir/config.toml"
     cp "$dir/checkpoints/latest.safetensors" "$done_dir/final.safetensors"
     cp "$runs/$name.json" "$done_dir/info.json"
     rm -f "$done_dir"/transfer*.json "$done_dir"/recheck*.json
+    rm -rf "$done_dir/unfinished"
     say "$name: trained ($(tail -n 1 "$dir/metrics.csv" | cut -d, -f1) iterations)"
   fi
   local counts="3,5,7,9,11,13"
@@ -155,8 +168,8 @@ run_one() {
   done
   say "$name: evaluated ($episodes episodes a count, mean and sample; rechecked at 7 on other scenes)"
 }
-export -f run_one say last_iteration config_iterations finished train_to
-export runs exp bin budget episodes
+export -f run_one say last_iteration config_iterations finished train_to save_unfinished restore_unfinished
+export runs exp bin budget episodes resume_files
 
 names="$(experiments)"
 total="$(echo "$names" | wc -l)"

@@ -61,3 +61,73 @@ fn reproduce_quick_writes_a_complete_results_file_into_its_folder_only() {
     assert_eq!(log.matches("new run").count(), 1, "{log}");
     assert!(report.exists(), "the report is written again");
 }
+
+/// A run stopped part-way (a signal, a session's end) leaves its resumable
+/// state beside the finished runs; a rerun on a machine without the run
+/// folders, as a later session's is, goes on from it instead of from
+/// iteration 0.
+#[test]
+fn a_run_stopped_part_way_goes_on_from_its_saved_state_on_a_fresh_machine() {
+    use e2e::{metrics, wait_for, wait_until};
+    use std::time::Duration;
+    let dir = temp_dir("reproduce-resume");
+    let reproduce = || {
+        let mut command = std::process::Command::new("bash");
+        command
+            .arg(root().join("scripts/reproduce.sh"))
+            .args([
+                "--quick",
+                "--models",
+                "mlp",
+                "--no-studies",
+                "--budget",
+                "8",
+                "--jobs",
+                "1",
+            ])
+            .args(["--out", dir.to_str().unwrap()])
+            .env("FAM_HGNN_BIN", bin_dir());
+        command
+    };
+    let run = dir.join("runs/reproduce/mlp-s0");
+    let mut first = reproduce().spawn().unwrap();
+    wait_until(Duration::from_secs(300), "the first iteration", || {
+        !metrics(&run).is_empty()
+    });
+    let stopped = std::process::Command::new("pkill")
+        .args(["-TERM", "-f", &format!("run-dir {}", run.display())])
+        .status()
+        .unwrap();
+    assert!(stopped.success(), "no learner of {} to stop", run.display());
+    let status = wait_for(&mut first, Duration::from_secs(300), "the stopped reproduce.sh");
+    assert!(!status.success(), "a run stopped short fails the script");
+    let done = dir.join("results/experiments/mlp-s0");
+    let saved = done.join("unfinished");
+    assert!(saved.join("checkpoints/latest.safetensors").exists());
+    assert!(!done.join("final.safetensors").exists());
+    let kept = metrics(&saved);
+    // Eight iterations leave the signal time to arrive before the last one.
+    assert!((1..8).contains(&kept.len()), "{} rows saved", kept.len());
+
+    std::fs::remove_dir_all(dir.join("runs")).unwrap();
+    assert!(reproduce().status().unwrap().success());
+    let log = std::fs::read_to_string(run.join("train.log")).unwrap();
+    assert!(
+        log.contains(&format!(
+            "resumed run: seed 0, 1 gradient threads, from iteration {}",
+            kept.len()
+        )),
+        "{log}"
+    );
+    assert!(!log.contains("new run"), "{log}");
+    let rows = metrics(&done);
+    assert_eq!(rows.len(), 8);
+    assert_eq!(
+        rows[..kept.len()],
+        kept[..],
+        "the saved iterations are kept as they were"
+    );
+    assert!(done.join("final.safetensors").exists());
+    assert!(!saved.exists(), "the saved state goes once the run is finished");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

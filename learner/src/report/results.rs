@@ -316,9 +316,17 @@ fn recheck_verdict(row: &Evaluated, re: &Evaluated) -> Option<(bool, bool)> {
 pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()> {
     let mut experiments = Vec::new();
     let mut unfinished = Vec::new();
+    // Runs stopped part-way, with the state reproduce.sh resumes them from.
+    let mut in_progress = Vec::new();
     for entry in std::fs::read_dir(dir).with_context(|| format!("cannot list {}", dir.display()))? {
         let path = entry?.path();
         if !path.join("info.json").exists() {
+            if let Ok(saved) = MetricsTable::read(&path.join("unfinished/metrics.csv")) {
+                let name = path
+                    .file_name()
+                    .map_or(String::new(), |n| n.to_string_lossy().into_owned());
+                in_progress.push((name, saved.last("iteration")));
+            }
             continue;
         }
         if !path.join("transfer.json").exists() {
@@ -1069,6 +1077,19 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
             unfinished.join(", ")
         )?;
     }
+    if !in_progress.is_empty() {
+        in_progress.sort_by(|a, b| a.0.cmp(&b.0));
+        let runs: Vec<String> = in_progress
+            .iter()
+            .map(|(name, reached)| format!("{name} at iteration {reached} of {budget}"))
+            .collect();
+        writeln!(
+            md,
+            "- Stopped part-way, left out above: {}. `scripts/reproduce.sh` resumes each from the state in its \
+             `unfinished/` folder.",
+            runs.join(", ")
+        )?;
+    }
     writeln!(md, "\n## Runs\n")?;
     writeln!(
         md,
@@ -1333,6 +1354,25 @@ mod tests {
         ] {
             assert!(md.contains(needle), "no `{needle}` in:\n{md}");
         }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_run_stopped_part_way_is_named_with_its_iteration_and_left_out() {
+        let dir = study("in-progress");
+        let saved = dir.join("gat-s0/unfinished");
+        std::fs::create_dir_all(&saved).unwrap();
+        std::fs::write(
+            saved.join("metrics.csv"),
+            "iteration,transitions,success_rate\n1,81920,0.1\n2,163840,0.2\n3,245760,0.3\n",
+        )
+        .unwrap();
+        let md = report(&dir);
+        assert!(
+            md.contains("Stopped part-way, left out above: gat-s0 at iteration 3 of 300."),
+            "{md}"
+        );
+        assert!(!md.contains("| GAT |"), "{md}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
