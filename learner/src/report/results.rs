@@ -176,6 +176,20 @@ struct Comparison {
     counts: usize,
 }
 
+/// Whether a claim that one side beats each of the others holds, from the
+/// verdicts of that side against each: `against` says what breaks it.
+fn claim_status(verdicts: &[Verdict], against: &str) -> String {
+    let ahead = |v: &Verdict| matches!(v, Verdict::Ahead | Verdict::LikelyAhead);
+    let behind = |v: &Verdict| matches!(v, Verdict::Behind | Verdict::LikelyBehind);
+    if verdicts.iter().all(ahead) {
+        "holds here".to_string()
+    } else if verdicts.iter().any(behind) {
+        format!("**does not hold here**: {against}")
+    } else {
+        "is not settled by these seeds".to_string()
+    }
+}
+
 impl Comparison {
     fn verdict(&self) -> Verdict {
         if self.a.seeds < 2 || self.b.seeds < 2 {
@@ -453,26 +467,28 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         c.dedup();
         c
     };
-    // Every seed's evaluation of group `g` at `n` obstacles.
-    let evaluations = |g: &str, n: u64, mode: Mode| -> Vec<Evaluated> {
-        groups.get(g).map_or(Vec::new(), |runs| {
-            runs.iter()
-                .filter_map(|e| match mode {
-                    Mode::Deterministic => Some(&e.deterministic),
-                    Mode::Sampled => e.sampled.as_ref(),
-                })
-                .filter_map(|t| t.get(&n).copied())
-                .collect()
-        })
+    // Every run's evaluation at `n` obstacles.
+    let evaluations_of = |runs: &[&Experiment], n: u64, mode: Mode| -> Vec<Evaluated> {
+        runs.iter()
+            .filter_map(|e| match mode {
+                Mode::Deterministic => Some(&e.deterministic),
+                Mode::Sampled => e.sampled.as_ref(),
+            })
+            .filter_map(|t| t.get(&n).copied())
+            .collect()
     };
-    let success = |g: &str, n: u64, mode: Mode| -> Option<OverSeeds> {
+    let runs_of = |g: &str| -> &[&Experiment] { groups.get(g).map_or(&[], Vec::as_slice) };
+    // Every seed's evaluation of group `g` at `n` obstacles.
+    let evaluations = |g: &str, n: u64, mode: Mode| evaluations_of(runs_of(g), n, mode);
+    let success_of = |runs: &[&Experiment], n: u64, mode: Mode| -> Option<OverSeeds> {
         OverSeeds::of(
-            &evaluations(g, n, mode)
+            &evaluations_of(runs, n, mode)
                 .iter()
                 .map(|e| e.success)
                 .collect::<Vec<_>>(),
         )
     };
+    let success = |g: &str, n: u64, mode: Mode| success_of(runs_of(g), n, mode);
     let mean_return = |g: &str, n: u64| -> Option<f64> {
         let r: Vec<f64> = evaluations(g, n, Mode::Deterministic)
             .iter()
@@ -480,28 +496,29 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
             .collect();
         (!r.is_empty()).then(|| mean(&r))
     };
-    // `a` against `b`, over the counts both were evaluated at.
-    let compare = |a: &str, b: &str, mode: Mode| -> Option<Comparison> {
+    // Runs `a` against runs `b`, over the counts both were evaluated at.
+    let compare_runs = |a: &[&Experiment], b: &[&Experiment], mode: Mode| -> Option<Comparison> {
         let shared: Vec<u64> = counts
             .iter()
             .copied()
-            .filter(|&n| !evaluations(a, n, mode).is_empty() && !evaluations(b, n, mode).is_empty())
+            .filter(|&n| !evaluations_of(a, n, mode).is_empty() && !evaluations_of(b, n, mode).is_empty())
             .collect();
-        let scores = |g: &str| -> Vec<Vec<f64>> {
+        let scores = |runs: &[&Experiment]| -> Vec<Vec<f64>> {
             shared
                 .iter()
-                .map(|&n| evaluations(g, n, mode).iter().map(|e| e.success).collect())
+                .map(|&n| evaluations_of(runs, n, mode).iter().map(|e| e.success).collect())
                 .collect()
         };
         let (improvement, improvement_ci) = probability_of_improvement_ci(&scores(a), &scores(b));
         Some(Comparison {
-            a: success(a, 7, mode)?,
-            b: success(b, 7, mode)?,
+            a: success_of(a, 7, mode)?,
+            b: success_of(b, 7, mode)?,
             improvement,
             improvement_ci,
             counts: shared.len(),
         })
     };
+    let compare = |a: &str, b: &str, mode: Mode| compare_runs(runs_of(a), runs_of(b), mode);
     let has_sampled = experiments.iter().any(|e| e.sampled.is_some());
     let modes: Vec<Mode> = if has_sampled {
         vec![Mode::Deterministic, Mode::Sampled]
@@ -837,16 +854,18 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         writeln!(md)?;
     }
 
-    // Figs. 12 and 13: the sensitivity studies, beside the base FAM-HGNN.
+    // Figs. 13 and 12: the sensitivity studies, beside the base FAM-HGNN.
+    // Each study's base and variants, for the claims below.
+    let mut studies: Vec<(&str, Vec<&Experiment>, Vec<&String>)> = Vec::new();
     for (title, prefix, png, what) in [
         (
-            "The readout (the paper's Fig. 12)",
+            "The readout (the paper's Fig. 13)",
             "readout ",
             "readout.png",
             "readout",
         ),
         (
-            "The embedding size of the heads (the paper's Fig. 13)",
+            "The embedding size of the heads (the paper's Fig. 12)",
             "heads ",
             "embedding.png",
             "head sizes",
@@ -891,6 +910,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
             "| {what} | seeds | training return (last 100) | success at 7 obstacles, deterministic | sampled |"
         )?;
         writeln!(md, "|---|---:|---:|---:|---:|")?;
+        studies.push((prefix, base.clone(), variants.clone()));
         let rows = std::iter::once((base_label.to_string(), base.clone()))
             .chain(variants.iter().map(|v| (v.to_string(), groups[*v].clone())));
         for (label, runs) in rows {
@@ -989,15 +1009,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
             .collect();
         if !against.is_empty() {
             let verdicts: Vec<Verdict> = against.iter().map(|(_, c)| c.verdict()).collect();
-            let ahead = |v: &Verdict| matches!(v, Verdict::Ahead | Verdict::LikelyAhead);
-            let behind = |v: &Verdict| matches!(v, Verdict::Behind | Verdict::LikelyBehind);
-            let summary = if verdicts.iter().all(ahead) {
-                "holds here".to_string()
-            } else if verdicts.iter().any(behind) {
-                "**does not hold here**: some model is ahead of FAM-HGNN".to_string()
-            } else {
-                "is not settled by these seeds".to_string()
-            };
+            let summary = claim_status(&verdicts, "some model is ahead of FAM-HGNN");
             writeln!(
                 md,
                 "- The paper's claim that FAM-HGNN beats every GNN- and MLP-based agent {summary}."
@@ -1050,6 +1062,55 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
                     Verdict::TooFewSeeds => "too few seeds to say whether FAM helps",
                 };
                 writeln!(md, "- {na} against {nb}: {verdict}; {}.", c.describe(&na, &nb))?;
+            }
+        }
+        // The sensitivity studies: each variant against the base FAM-HGNN
+        // runs of the same seeds.
+        for (prefix, base, variants) in &studies {
+            let name = |group: &str| match group.strip_prefix("readout ") {
+                Some(r) => format!("the {r} readout"),
+                None => group.to_string(),
+            };
+            let (base_name, claim, tested) = if *prefix == "readout " {
+                (
+                    "Eq. 19's readout",
+                    "that every other readout does worse than Eq. 19's (Fig. 13)",
+                    "another readout is ahead of Eq. 19's",
+                )
+            } else {
+                (
+                    "heads [64]",
+                    "that FAM-HGNN does best with heads no wider than its 40-wide readout, so wider heads \
+                     ([128], [64, 64]) do worse than [64] (Fig. 12)",
+                    "a wider head size is ahead of [64]",
+                )
+            };
+            let against: Vec<(&String, Comparison)> = variants
+                .iter()
+                .filter_map(|v| Some((*v, compare_runs(base, runs_of(v), mode)?)))
+                .collect();
+            // The head-size claim is about the wider heads only.
+            let wider = |v: &str| v.contains("128") || v.contains(',');
+            let verdicts: Vec<Verdict> = against
+                .iter()
+                .filter(|(v, _)| *prefix == "readout " || wider(v))
+                .map(|(_, c)| c.verdict())
+                .collect();
+            if verdicts.is_empty() {
+                continue;
+            }
+            writeln!(
+                md,
+                "- The paper's claim {claim} {}.",
+                claim_status(&verdicts, tested)
+            )?;
+            for (v, c) in &against {
+                writeln!(
+                    md,
+                    "  - {}: {}.",
+                    phrase(c.verdict(), base_name, &name(v)),
+                    c.describe(base_name, &name(v))
+                )?;
             }
         }
         writeln!(md)?;
@@ -1351,6 +1412,67 @@ mod tests {
         for needle in [
             "**does not hold here**: some model is ahead of FAM-HGNN",
             "**FAM-HGNN is behind GCN** (the intervals separate)",
+        ] {
+            assert!(md.contains(needle), "no `{needle}` in:\n{md}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A study's run: an experiment of FAM-HGNN under its own name, with
+    /// `key` (readout or head_sizes) set to `value` in its info.json.
+    fn variant(dir: &Path, name: &str, seed: u64, key: &str, value: serde_json::Value, at: f64) {
+        experiment(dir, name, seed, &[3, 7], &[at, at]);
+        let info = dir.join(format!("{name}-s{seed}/info.json"));
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&info).unwrap()).unwrap();
+        v["model"] = "fam-hgnn".into();
+        v[key] = value;
+        std::fs::write(info, v.to_string()).unwrap();
+    }
+
+    #[test]
+    fn the_studies_claims_are_tested_against_the_base_runs_of_their_seeds() {
+        let dir = study("studies");
+        // FAM-HGNN's seeds 0-2 are at 88-92%; seeds 3 and 4 (95%, 91%) are no base.
+        for (seed, s) in [0.10, 0.05, 0.12].into_iter().enumerate() {
+            variant(
+                &dir,
+                "fam-hgnn-readout-mean",
+                seed as u64,
+                "readout",
+                "mean".into(),
+                s,
+            );
+        }
+        for (seed, s) in [0.89, 0.93, 0.87].into_iter().enumerate() {
+            variant(
+                &dir,
+                "fam-hgnn-readout-robot-target",
+                seed as u64,
+                "readout",
+                "robot-target".into(),
+                s,
+            );
+        }
+        for (seed, s) in [0.97, 0.98, 0.99].into_iter().enumerate() {
+            variant(
+                &dir,
+                "fam-hgnn-heads-128",
+                seed as u64,
+                "head_sizes",
+                serde_json::json!([128]),
+                s,
+            );
+        }
+        let md = report(&dir);
+        for needle in [
+            "## The readout (the paper's Fig. 13)",
+            "## The embedding size of the heads (the paper's Fig. 12)",
+            "The paper's claim that every other readout does worse than Eq. 19's (Fig. 13) is not settled by these seeds.",
+            "  - Eq. 19's readout is ahead of the mean readout (the intervals separate)",
+            "  - these seeds cannot tell Eq. 19's readout and the robot-target readout apart",
+            "do worse than [64] (Fig. 12) **does not hold here**: a wider head size is ahead of [64].",
+            "  - **heads [64] is behind heads [128]** (the intervals separate)",
         ] {
             assert!(md.contains(needle), "no `{needle}` in:\n{md}");
         }
