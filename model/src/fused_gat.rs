@@ -128,10 +128,19 @@ impl FusedGat {
         self.layers.last().map_or(NODE_FEATURES, |l| l.out)
     }
 
-    fn activate(&self, x: V) -> V {
+    /// The activation of one value: ReLU as `x > 0 ? x : 0`, which is what
+    /// `maxps(x, 0)` gives for every input, NaN and -0 included.
+    #[inline(always)]
+    fn activate(&self, x: f32) -> f32 {
         match self.activation {
-            Activation::Relu => x.max(V::ZERO),
-            Activation::Tanh => V::new(x.to_array().map(crate::ops::tanh_approx)),
+            Activation::Relu => {
+                if x > 0.0 {
+                    x
+                } else {
+                    0.0
+                }
+            }
+            Activation::Tanh => crate::ops::tanh_approx(x),
         }
     }
 
@@ -199,9 +208,15 @@ impl FusedGat {
                 GatAttention::new(shape.concat).forward_group(&z, shape.vectors(p), shape.dims(n));
             let width = shape.width();
             let bias = &p[shape.bias()..shape.bias() + width];
-            for row in merged.chunks_exact_mut(width) {
+            // On plain lane arrays: in `wide`'s two-half vectors this loop
+            // stored each half apart and loaded them back as one, a stall.
+            for row in lanes_mut(&mut merged).chunks_exact_mut(width) {
                 for (y, &bj) in row.iter_mut().zip(bias) {
-                    *y = self.activate(*y + V::splat(bj));
+                    let mut t = *y;
+                    for x in &mut t {
+                        *x = self.activate(*x + bj);
+                    }
+                    *y = t;
                 }
             }
             zs.push(z);
@@ -237,11 +252,21 @@ impl FusedGat {
             let (inp, hf, width) = (shape.inp, shape.hf(), shape.width());
             let (x, y) = (&g.h[li], &g.h[li + 1]);
             // Through the activation.
-            for (d, &y) in dh.iter_mut().zip(y) {
-                *d = match self.activation {
-                    Activation::Relu => y.simd_gt(V::ZERO).select(*d, V::ZERO),
-                    Activation::Tanh => *d * (V::ONE - y * y),
-                };
+            for (d, y) in lanes_mut(&mut dh).iter_mut().zip(lanes(y)) {
+                let mut t = *d;
+                for (dl, &yl) in t.iter_mut().zip(y) {
+                    *dl = match self.activation {
+                        Activation::Relu => {
+                            if yl > 0.0 {
+                                *dl
+                            } else {
+                                0.0
+                            }
+                        }
+                        Activation::Tanh => *dl * (1.0 - yl * yl),
+                    };
+                }
+                *d = t;
             }
             for row in dh.chunks_exact(width) {
                 for (db, &d) in dp[shape.bias()..shape.bias() + width].iter_mut().zip(row) {
