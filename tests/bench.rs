@@ -124,8 +124,13 @@ fn bench_sh_quick_writes_a_complete_report_with_its_plots() {
     ] {
         assert!(md.contains(section), "no `{section}` in:\n{md}");
     }
+    // The measured sections, not the notes on what was tried (prose).
+    let figures = md
+        .split("## The two slowest stages, and what was tried")
+        .next()
+        .unwrap();
     assert!(
-        !md.contains("NaN") && !md.contains("n/a"),
+        !figures.contains("NaN") && !figures.contains("n/a"),
         "a figure is missing:\n{md}"
     );
     for png in ["latency.png", "scaling.png"] {
