@@ -144,6 +144,21 @@ impl FusedGat {
         }
     }
 
+    /// The gradient `d` through the activation whose output was `y`.
+    #[inline(always)]
+    fn activate_back(&self, d: f32, y: f32) -> f32 {
+        match self.activation {
+            Activation::Relu => {
+                if y > 0.0 {
+                    d
+                } else {
+                    0.0
+                }
+            }
+            Activation::Tanh => d * (1.0 - y * y),
+        }
+    }
+
     /// [`FusedGat::forward_group`], compiled for AVX2 where the CPU has it;
     /// the arithmetic, and so every result, is the same on either path.
     fn forward_group_fast(&self, p: &[f32], nodes: &[f32], b: usize, n: usize, first: usize) -> Group {
@@ -255,16 +270,7 @@ impl FusedGat {
             for (d, y) in lanes_mut(&mut dh).iter_mut().zip(lanes(y)) {
                 let mut t = *d;
                 for (dl, &yl) in t.iter_mut().zip(y) {
-                    *dl = match self.activation {
-                        Activation::Relu => {
-                            if yl > 0.0 {
-                                *dl
-                            } else {
-                                0.0
-                            }
-                        }
-                        Activation::Tanh => *dl * (1.0 - yl * yl),
-                    };
+                    *dl = self.activate_back(*dl, yl);
                 }
                 *d = t;
             }

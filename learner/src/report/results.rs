@@ -478,8 +478,6 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
             .collect()
     };
     let runs_of = |g: &str| -> &[&Experiment] { groups.get(g).map_or(&[], Vec::as_slice) };
-    // Every seed's evaluation of group `g` at `n` obstacles.
-    let evaluations = |g: &str, n: u64, mode: Mode| evaluations_of(runs_of(g), n, mode);
     let success_of = |runs: &[&Experiment], n: u64, mode: Mode| -> Option<OverSeeds> {
         OverSeeds::of(
             &evaluations_of(runs, n, mode)
@@ -490,7 +488,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
     };
     let success = |g: &str, n: u64, mode: Mode| success_of(runs_of(g), n, mode);
     let mean_return = |g: &str, n: u64| -> Option<f64> {
-        let r: Vec<f64> = evaluations(g, n, Mode::Deterministic)
+        let r: Vec<f64> = evaluations_of(runs_of(g), n, Mode::Deterministic)
             .iter()
             .map(|e| e.mean_return)
             .collect();
@@ -1089,8 +1087,12 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
                 .iter()
                 .filter_map(|v| Some((*v, compare_runs(base, runs_of(v), mode)?)))
                 .collect();
-            // The head-size claim is about the wider heads only.
-            let wider = |v: &str| v.contains("128") || v.contains(',');
+            // The head-size claim is about the heads wider than [64] only.
+            let wider = |v: &str| {
+                runs_of(v)
+                    .first()
+                    .is_some_and(|e| e.info.head_sizes.iter().sum::<usize>() > 64)
+            };
             let verdicts: Vec<Verdict> = against
                 .iter()
                 .filter(|(v, _)| *prefix == "readout " || wider(v))
