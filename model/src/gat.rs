@@ -17,7 +17,10 @@ use wide::f32x8 as V;
 use crate::batch::GraphBatch;
 use crate::config::{Activation, ModelConfig};
 use crate::fam_hgnn::Pass;
-use crate::lanes::{load_vectors, store_vectors, LANES};
+use crate::lanes::{
+    add_lanes, exp_lanes, fma_lanes, fma_scalar, lanes, lanes_mut, load_vectors, mul_lanes, store_vectors,
+    zip_lanes, L, LANES, ZERO,
+};
 use crate::ops;
 use crate::params::{xavier_uniform, ActValues, ParamSet};
 
@@ -168,9 +171,10 @@ impl GatLayer {
 /// `W` being `H * F` (concatenated heads) or `F` (their mean), with a
 /// hand-written backward for all three inputs. Per graph this is a few
 /// thousand multiply-adds on rows of eight to ten values: one graph at a
-/// time they neither vectorise nor amortise candle's per-op cost. The lanes
-/// are `wide`'s explicit vectors: the compiler's own vectorisation of these
-/// short loops over `[f32; 8]` shuffled values between lanes instead.
+/// time they neither vectorise nor amortise candle's per-op cost. The
+/// arithmetic runs on plain `[f32; 8]` lanes, each step through a local
+/// copy (see [`crate::lanes`]), which compiles eight wide under AVX2: in a
+/// build without `target-cpu`, `wide`'s own vectors run as two halves.
 pub(crate) struct GatAttention {
     concat: bool,
     /// The forward pass's attention of every group, for the backward of the
@@ -184,7 +188,7 @@ pub(crate) struct GatAttention {
 /// the memory the forward pass fills.
 #[derive(Debug)]
 pub(crate) struct GroupAttention {
-    alpha: Vec<V>,
+    alpha: Vec<L>,
 }
 
 /// The sizes of one application.
@@ -224,25 +228,33 @@ pub(crate) struct VectorGrads {
 }
 
 #[inline(always)]
-fn leaky(x: V) -> V {
-    x.simd_gt(V::ZERO).select(x, x * V::splat(0.2))
+fn leaky(x: L) -> L {
+    let mut out = x;
+    for l in 0..LANES {
+        out[l] = if x[l] > 0.0 { x[l] } else { x[l] * 0.2 };
+    }
+    out
 }
 
 /// The LeakyReLU's slope at `x`.
 #[inline(always)]
-fn leaky_slope(x: V) -> V {
-    x.simd_gt(V::ZERO).select(V::ONE, V::splat(0.2))
+fn leaky_slope(x: L) -> L {
+    let mut out = x;
+    for l in 0..LANES {
+        out[l] = if x[l] > 0.0 { 1.0 } else { 0.2 };
+    }
+    out
 }
 
 /// `a . z_vk` for every node `v` and head `k` of a group.
 #[inline(always)]
-fn scores(a: &[f32], z: &[V], d: Dims) -> Vec<V> {
-    let mut s = vec![V::ZERO; d.n * d.h];
+fn scores(a: &[f32], z: &[L], d: Dims) -> Vec<L> {
+    let mut s = vec![ZERO; d.n * d.h];
     for v in 0..d.n {
         for k in 0..d.h {
-            let mut acc = V::ZERO;
-            for (&a, &z) in a[k * d.f..(k + 1) * d.f].iter().zip(&z[d.row(v, k)]) {
-                acc += V::splat(a) * z;
+            let mut acc = ZERO;
+            for (&a, z) in a[k * d.f..(k + 1) * d.f].iter().zip(&z[d.row(v, k)]) {
+                fma_scalar(&mut acc, a, z);
             }
             s[v * d.h + k] = acc;
         }
@@ -253,25 +265,26 @@ fn scores(a: &[f32], z: &[V], d: Dims) -> Vec<V> {
 /// The attention of a group: the softmax over the sources `v` of
 /// `LeakyReLU(s_src[v] + s_dst[u])`, for every node `u` and head `k`.
 #[inline(always)]
-fn group_attention(z: &[V], a: Vectors, d: Dims) -> GroupAttention {
+fn group_attention(z: &[L], a: Vectors, d: Dims) -> GroupAttention {
     let (s_src, s_dst) = (scores(a.src, z, d), scores(a.dst, z, d));
-    let mut e = vec![V::ZERO; d.n];
-    let mut alpha = vec![V::ZERO; d.n * d.n * d.h];
+    let mut e = vec![ZERO; d.n];
+    let mut alpha = vec![ZERO; d.n * d.n * d.h];
     for u in 0..d.n {
         for k in 0..d.h {
-            let mut top = V::splat(f32::MIN);
+            let mut top = [f32::MIN; LANES];
             for (v, e) in e.iter_mut().enumerate() {
-                *e = leaky(s_src[v * d.h + k] + s_dst[u * d.h + k]);
-                top = top.max(*e);
+                *e = leaky(add_lanes(s_src[v * d.h + k], s_dst[u * d.h + k]));
+                top = zip_lanes(top, *e, |t, e| if e > t { e } else { t });
             }
-            let mut total = V::ZERO;
+            let mut total = ZERO;
             for (v, &e) in e.iter().enumerate() {
-                let w = (e - top).exp();
+                let w = exp_lanes(zip_lanes(e, top, |e, t| e - t));
                 alpha[d.edge(v, u, k)] = w;
-                total += w;
+                total = add_lanes(total, w);
             }
             for v in 0..d.n {
-                alpha[d.edge(v, u, k)] /= total;
+                let i = d.edge(v, u, k);
+                alpha[i] = zip_lanes(alpha[i], total, |w, t| w / t);
             }
         }
     }
@@ -297,14 +310,16 @@ impl GatAttention {
     /// The merged output of one group (`[N, W]` per lane) and its attention.
     #[inline(always)]
     pub(crate) fn forward_group(&self, z: &[V], a: Vectors, d: Dims) -> (Vec<V>, GroupAttention) {
+        let z = lanes(z);
         let att = group_attention(z, a, d);
         let mut mixed = vec![V::ZERO; d.n * d.h * d.f];
+        let m = lanes_mut(&mut mixed);
         for v in 0..d.n {
             for u in 0..d.n {
                 for k in 0..d.h {
                     let w = att.alpha[d.edge(v, u, k)];
-                    for (m, &z) in mixed[d.row(u, k)].iter_mut().zip(&z[d.row(v, k)]) {
-                        *m += w * z;
+                    for (m, z) in m[d.row(u, k)].iter_mut().zip(&z[d.row(v, k)]) {
+                        fma_lanes(m, &w, z);
                     }
                 }
             }
@@ -312,16 +327,17 @@ impl GatAttention {
         if self.concat {
             return (mixed, att);
         }
-        let heads = V::splat(d.h as f32);
+        let heads = [d.h as f32; LANES];
         let mut mean = vec![V::ZERO; d.n * d.f];
+        let means = lanes_mut(&mut mean);
         for u in 0..d.n {
             for k in 0..d.h {
-                for (m, &x) in mean[u * d.f..(u + 1) * d.f].iter_mut().zip(&mixed[d.row(u, k)]) {
-                    *m += x;
+                for (m, &x) in means[u * d.f..(u + 1) * d.f].iter_mut().zip(&m[d.row(u, k)]) {
+                    *m = add_lanes(*m, x);
                 }
             }
-            for m in &mut mean[u * d.f..(u + 1) * d.f] {
-                *m /= heads;
+            for m in &mut means[u * d.f..(u + 1) * d.f] {
+                *m = zip_lanes(*m, heads, |m, h| m / h);
             }
         }
         (mean, att)
@@ -340,33 +356,35 @@ impl GatAttention {
         d: Dims,
         grads: &mut VectorGrads,
     ) -> Vec<V> {
+        let (z, g) = (lanes(z), lanes(g));
         // The gradient of every head's mix: the merge's backward.
-        let g_mixed: Vec<V> = if self.concat {
+        let g_mixed: Vec<L> = if self.concat {
             g.to_vec()
         } else {
-            let heads = V::splat(d.h as f32);
-            let mut full = vec![V::ZERO; d.n * d.h * d.f];
+            let heads = [d.h as f32; LANES];
+            let mut full = vec![ZERO; d.n * d.h * d.f];
             for u in 0..d.n {
                 for k in 0..d.h {
                     for (x, &g) in full[d.row(u, k)].iter_mut().zip(&g[u * d.f..(u + 1) * d.f]) {
-                        *x = g / heads;
+                        *x = zip_lanes(g, heads, |g, h| g / h);
                     }
                 }
             }
             full
         };
         // Through the weighted sum: to z directly and to alpha.
-        let mut dz = vec![V::ZERO; d.n * d.h * d.f];
-        let mut dalpha = vec![V::ZERO; d.n * d.n * d.h];
+        let mut dz_out = vec![V::ZERO; d.n * d.h * d.f];
+        let dz = lanes_mut(&mut dz_out);
+        let mut dalpha = vec![ZERO; d.n * d.n * d.h];
         for v in 0..d.n {
             for u in 0..d.n {
                 for k in 0..d.h {
                     let i = d.edge(v, u, k);
-                    let (w, mut sum) = (att.alpha[i], V::ZERO);
+                    let (w, mut sum) = (att.alpha[i], ZERO);
                     let rows = dz[d.row(v, k)].iter_mut().zip(&z[d.row(v, k)]);
-                    for ((dz, &z), &gu) in rows.zip(&g_mixed[d.row(u, k)]) {
-                        *dz += w * gu;
-                        sum += z * gu;
+                    for ((dz, z), gu) in rows.zip(&g_mixed[d.row(u, k)]) {
+                        fma_lanes(dz, &w, gu);
+                        fma_lanes(&mut sum, z, gu);
                     }
                     dalpha[i] = sum;
                 }
@@ -374,42 +392,46 @@ impl GatAttention {
         }
         // Through the softmax over v and the LeakyReLU, to the two scores.
         let (s_src, s_dst) = (scores(a.src, z, d), scores(a.dst, z, d));
-        let mut ds_src = vec![V::ZERO; d.n * d.h];
-        let mut ds_dst = vec![V::ZERO; d.n * d.h];
+        let mut ds_src = vec![ZERO; d.n * d.h];
+        let mut ds_dst = vec![ZERO; d.n * d.h];
         for u in 0..d.n {
             for k in 0..d.h {
-                let mut dot = V::ZERO;
+                let mut dot = ZERO;
                 for v in 0..d.n {
                     let i = d.edge(v, u, k);
-                    dot += att.alpha[i] * dalpha[i];
+                    fma_lanes(&mut dot, &att.alpha[i], &dalpha[i]);
                 }
                 for v in 0..d.n {
                     let i = d.edge(v, u, k);
-                    let slope = leaky_slope(s_src[v * d.h + k] + s_dst[u * d.h + k]);
-                    let de = att.alpha[i] * (dalpha[i] - dot) * slope;
-                    ds_src[v * d.h + k] += de;
-                    ds_dst[u * d.h + k] += de;
+                    let slope = leaky_slope(add_lanes(s_src[v * d.h + k], s_dst[u * d.h + k]));
+                    let centred = zip_lanes(dalpha[i], dot, |a, b| a - b);
+                    let de = mul_lanes(mul_lanes(att.alpha[i], centred), slope);
+                    ds_src[v * d.h + k] = add_lanes(ds_src[v * d.h + k], de);
+                    ds_dst[u * d.h + k] = add_lanes(ds_dst[u * d.h + k], de);
                 }
             }
         }
         // Through the scores s = a . z.
+        let (gsrc, gdst) = (lanes_mut(&mut grads.src), lanes_mut(&mut grads.dst));
         for v in 0..d.n {
             for k in 0..d.h {
                 let (s, t) = (ds_src[v * d.h + k], ds_dst[v * d.h + k]);
                 let head = k * d.f..(k + 1) * d.f;
-                let sums = grads.src[head.clone()]
-                    .iter_mut()
-                    .zip(&mut grads.dst[head.clone()]);
+                let sums = gsrc[head.clone()].iter_mut().zip(&mut gdst[head.clone()]);
                 let vectors = a.src[head.clone()].iter().zip(&a.dst[head]);
                 let rows = dz[d.row(v, k)].iter_mut().zip(&z[d.row(v, k)]);
-                for (((dz, &z), (ds, dd)), (&a_s, &a_d)) in rows.zip(sums).zip(vectors) {
-                    *ds += s * z;
-                    *dd += t * z;
-                    *dz += V::splat(a_s) * s + V::splat(a_d) * t;
+                for (((dz, z), (ds, dd)), (&a_s, &a_d)) in rows.zip(sums).zip(vectors) {
+                    fma_lanes(ds, &s, z);
+                    fma_lanes(dd, &t, z);
+                    let mut both = ZERO;
+                    for l in 0..LANES {
+                        both[l] = a_s * s[l] + a_d * t[l];
+                    }
+                    *dz = add_lanes(*dz, both);
                 }
             }
         }
-        dz
+        dz_out
     }
 
     /// [`GatAttention::forward_group`], compiled for AVX2 where the CPU has
@@ -552,7 +574,7 @@ impl CustomOp3 for GatAttention {
             let att = match &cached {
                 Some(c) => &c[group],
                 None => {
-                    computed = group_attention(&zv, a, d);
+                    computed = group_attention(lanes(&zv), a, d);
                     &computed
                 }
             };

@@ -32,6 +32,106 @@ pub fn fma_scalar(d: &mut L, a: f32, b: &L) {
     *d = t;
 }
 
+/// `f` of two values lane by lane, on a local copy (see [`fma_lanes`]).
+#[inline(always)]
+pub fn zip_lanes(a: L, b: L, f: impl Fn(f32, f32) -> f32) -> L {
+    let mut out = a;
+    for l in 0..LANES {
+        out[l] = f(a[l], b[l]);
+    }
+    out
+}
+
+/// `a + b`, lane by lane.
+#[inline(always)]
+pub fn add_lanes(a: L, b: L) -> L {
+    zip_lanes(a, b, |x, y| x + y)
+}
+
+/// `a * b`, lane by lane.
+#[inline(always)]
+pub fn mul_lanes(a: L, b: L) -> L {
+    zip_lanes(a, b, |x, y| x * y)
+}
+
+/// `e^x`, lane by lane: `wide::f32x8::exp`, whose every step runs as two
+/// halves in a build without `target-cpu` (a third of GAT's forward pass
+/// was its softmax's exponential), in 256-bit instructions where the CPU
+/// has AVX2. The same steps in the same order, so the same value bit for
+/// bit for every finite input (tested); `wide` itself elsewhere.
+#[inline(always)]
+pub fn exp_lanes(x: L) -> L {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2, checked just above.
+        return unsafe { exp_avx2(x) };
+    }
+    f32x8::new(x).exp().to_array()
+}
+
+/// [`exp_lanes`] for finite inputs in AVX2: the range reduction by `ln 2`
+/// in two parts, the degree-5 polynomial, and the power of two built in the
+/// exponent's bits (a subnormal below `2^-126`), as `wide` computes them.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn exp_avx2(x: L) -> L {
+    use std::arch::x86_64::*;
+    let c = |v: f32| _mm256_set1_ps(v);
+    let (mul, add, sub) = (_mm256_mul_ps, _mm256_add_ps, _mm256_sub_ps);
+    let xv = _mm256_loadu_ps(x.as_ptr());
+    let r = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(mul(
+        xv,
+        c(std::f32::consts::LOG2_E),
+    ));
+    let big = _mm256_cmp_ps::<_CMP_GT_OQ>(r, c(127.0));
+    let r_safe = _mm256_blendv_ps(r, c(127.0), big);
+    let scale = pow2n_avx2(_mm256_and_ps(sub(r, c(127.0)), big));
+    let y = sub(xv, mul(r, c(0.693_359_4)));
+    let y = sub(y, mul(r, c(-2.121_944_4e-4)));
+    let (y2, p) = (
+        mul(y, y),
+        [
+            1.0 / 2.0,
+            1.0 / 6.0,
+            1.0 / 24.0,
+            1.0 / 120.0,
+            1.0 / 720.0,
+            1.0 / 5040.0,
+        ],
+    );
+    let y4 = mul(y2, y2);
+    let low = add(mul(c(p[1]), y), c(p[0]));
+    let high = add(mul(add(mul(c(p[5]), y), c(p[4])), y4), low);
+    let poly = add(mul(add(mul(c(p[3]), y), c(p[2])), y2), high);
+    let z = add(mul(poly, y2), y);
+    let e = mul(mul(add(z, c(1.0)), scale), pow2n_avx2(r_safe));
+    let e = _mm256_blendv_ps(e, c(f32::INFINITY), _mm256_cmp_ps::<_CMP_GT_OQ>(xv, c(88.723)));
+    let e = _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(xv, c(-103.63)), e);
+    let mut out = ZERO;
+    _mm256_storeu_ps(out.as_mut_ptr(), e);
+    out
+}
+
+/// `2^a` for whole `a`, in AVX2 (see [`exp_avx2`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn pow2n_avx2(a: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    let biased = _mm256_add_ps(a, _mm256_set1_ps(127.0 + 8_388_608.0));
+    let normal = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_castps_si256(biased)));
+    let valid = _mm256_cmp_ps::<_CMP_GE_OQ>(a, _mm256_set1_ps(-149.0));
+    let shift = _mm256_and_si256(
+        _mm256_cvttps_epi32(_mm256_add_ps(a, _mm256_set1_ps(149.0))),
+        _mm256_castps_si256(valid),
+    );
+    let one = _mm256_set1_epi32(1);
+    let subnormal = _mm256_and_ps(_mm256_castsi256_ps(_mm256_sllv_epi32(one, shift)), valid);
+    let is_sub = _mm256_cmp_ps::<_CMP_LT_OQ>(a, _mm256_set1_ps(-126.0));
+    _mm256_blendv_ps(normal, subnormal, is_sub)
+}
+
 /// The rows `first..first + LANES` of `src` (rows of `per` values; those
 /// past `rows` are zero), one lane each: `out[i][l] = src[(first + l) * per + i]`.
 pub fn load_group(src: &[f32], rows: usize, per: usize, first: usize, out: &mut Vec<L>) {
@@ -288,5 +388,44 @@ mod tests {
         store_group(&g, 10, 8, &mut back);
         assert_eq!(&back[24..], &src[24..]);
         assert!(back[..24].iter().all(|&x| x == 0.0));
+    }
+
+    /// Where the CPU lacks AVX2, `exp_lanes` is `wide`'s own and this test
+    /// compares it with itself.
+    #[test]
+    fn the_lane_exponential_is_wides_bit_for_bit() {
+        // Every finite input the softmax can meet, from deep underflow
+        // (subnormal and zero results) past overflow, and random bits.
+        let mut xs: Vec<f32> = (-120_000..=100_000).map(|i| i as f32 * 1e-3).collect();
+        xs.extend([
+            0.0,
+            -0.0,
+            f32::MIN_POSITIVE,
+            -f32::MIN_POSITIVE,
+            88.72,
+            88.73,
+            -87.34,
+            -103.6,
+        ]);
+        xs.extend([-103.7, -150.0, -1e30, 1e30, f32::MAX, f32::MIN]);
+        let mut state = 0x9e37_79b9_u32;
+        for _ in 0..100_000 {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            let x = f32::from_bits(state);
+            if x.is_finite() {
+                xs.push(x);
+            }
+        }
+        for chunk in xs.chunks(LANES) {
+            let mut x = ZERO;
+            x[..chunk.len()].copy_from_slice(chunk);
+            let ours = exp_lanes(x);
+            let wide = f32x8::new(x).exp().to_array();
+            for l in 0..chunk.len() {
+                assert_eq!(ours[l].to_bits(), wide[l].to_bits(), "exp({:e})", x[l]);
+            }
+        }
     }
 }
