@@ -183,13 +183,13 @@ impl FusedGat {
             // SAFETY: the CPU supports AVX2, checked just above.
             return unsafe { self.backward_group_avx2(p, g, dr, dp) };
         }
-        self.backward_group(p, g, dr, dp)
+        self.backward_group(p, g, dr, dp, false)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn backward_group_avx2(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [V]) {
-        self.backward_group(p, g, dr, dp)
+        self.backward_group(p, g, dr, dp, true)
     }
 
     /// Loads graphs `first..first + 8` (zero-padded past `b`) and runs the forward pass.
@@ -257,8 +257,10 @@ impl FusedGat {
     }
 
     /// Accumulates the parameter gradients of one group into `dp` (lanes).
+    /// `avx2`: the CPU has AVX2 (the weight gradient then runs in its
+    /// intrinsics).
     #[inline(always)]
-    fn backward_group(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [V]) {
+    fn backward_group(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [V], avx2: bool) {
         let (f, n) = (self.last_out(), g.n);
         let mut dh_last = vec![ZERO; n * f];
         eq19_readout_back(dr, &g.argmax, &g.argmin, n, f, &mut dh_last);
@@ -303,15 +305,15 @@ impl FusedGat {
             // for the first layer, whose input is data).
             let (dzl, xl) = (lanes(&dz), lanes(x));
             let dw = lanes_mut(&mut dp[shape.offset..shape.a_src()]);
-            for r in 0..hf {
-                for i in 0..inp {
-                    let mut acc = dw[r * inp + i];
-                    for v in 0..n {
-                        fma_lanes(&mut acc, &dzl[v * hf + r], &xl[v * inp + i]);
-                    }
-                    dw[r * inp + i] = acc;
-                }
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: `avx2` is set on the AVX2 path only, after the CPU's check.
+                unsafe { weight_gradient_avx2(dw, dzl, xl, n) };
+            } else {
+                weight_gradient(dw, dzl, xl, n, |_, _| true);
             }
+            #[cfg(not(target_arch = "x86_64"))]
+            weight_gradient(dw, dzl, xl, n, |_, _| true);
             if li == 0 {
                 break;
             }
@@ -331,6 +333,67 @@ impl FusedGat {
             dh = dx;
         }
     }
+}
+
+/// `dw[r][i] += sum_v dz[v][r] * x[v][i]` for the weights `(r, i)` that
+/// `which` picks, each weight's terms in node order.
+#[inline(always)]
+fn weight_gradient(dw: &mut [L], dz: &[L], x: &[L], n: usize, which: impl Fn(usize, usize) -> bool) {
+    let (hf, inp) = (dz.len() / n, x.len() / n);
+    for r in 0..hf {
+        for i in (0..inp).filter(|&i| which(r, i)) {
+            let mut acc = dw[r * inp + i];
+            for v in 0..n {
+                fma_lanes(&mut acc, &dz[v * hf + r], &x[v * inp + i]);
+            }
+            dw[r * inp + i] = acc;
+        }
+    }
+}
+
+/// [`weight_gradient`] of every weight in AVX2, blocks of `ROWS x COLS`
+/// weights held in registers while the nodes pass (each node's values then
+/// load once a block, where one weight at a time every sum was one chain of
+/// dependent adds); the weights outside the blocks one at a time. Each sum
+/// adds its terms in node order, a multiply then an add: the same values bit
+/// for bit.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn weight_gradient_avx2(dw: &mut [L], dz: &[L], x: &[L], n: usize) {
+    use std::arch::x86_64::*;
+    const ROWS: usize = 2;
+    const COLS: usize = 6;
+    let (hf, inp) = (dz.len() / n, x.len() / n);
+    let (rows, cols) = (hf - hf % ROWS, inp - inp % COLS);
+    for r0 in (0..rows).step_by(ROWS) {
+        for i0 in (0..cols).step_by(COLS) {
+            let mut acc = [[_mm256_setzero_ps(); COLS]; ROWS];
+            for (a, row) in acc.iter_mut().enumerate() {
+                for (b, acc) in row.iter_mut().enumerate() {
+                    *acc = _mm256_loadu_ps(dw[(r0 + a) * inp + i0 + b].as_ptr());
+                }
+            }
+            for v in 0..n {
+                let d = [
+                    _mm256_loadu_ps(dz[v * hf + r0].as_ptr()),
+                    _mm256_loadu_ps(dz[v * hf + r0 + 1].as_ptr()),
+                ];
+                for b in 0..COLS {
+                    let xb = _mm256_loadu_ps(x[v * inp + i0 + b].as_ptr());
+                    for (row, &d) in acc.iter_mut().zip(&d) {
+                        row[b] = _mm256_add_ps(row[b], _mm256_mul_ps(d, xb));
+                    }
+                }
+            }
+            for (a, row) in acc.iter().enumerate() {
+                for (b, acc) in row.iter().enumerate() {
+                    _mm256_storeu_ps(dw[(r0 + a) * inp + i0 + b].as_mut_ptr(), *acc);
+                }
+            }
+        }
+    }
+    weight_gradient(dw, dz, x, n, |r, i| r >= rows || i >= cols);
 }
 
 impl GroupedNetwork for FusedGat {
@@ -364,5 +427,32 @@ impl GroupedNetwork for FusedGat {
 
     fn group_backward(&self, p: &[f32], g: &Group, dout: &[L], dp: &mut [V], _scratch: &mut ()) {
         self.backward_group_fast(p, g, dout, dp)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Widths that leave weights outside the blocks on both sides.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_blocked_weight_gradient_is_the_plain_one_bit_for_bit() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return; // the plain sum is the only one there
+        }
+        let (n, hf, inp) = (5, 7, 13);
+        let values = |len: usize, salt: f32| -> Vec<L> {
+            (0..len)
+                .map(|j| std::array::from_fn(|l| ((j * LANES + l) as f32 * 0.61 + salt).sin()))
+                .collect()
+        };
+        let (dz, x) = (values(n * hf, 1.0), values(n * inp, 2.0));
+        let mut blocked = values(hf * inp, 3.0);
+        let mut plain = blocked.clone();
+        // SAFETY: the CPU supports AVX2, checked above.
+        unsafe { weight_gradient_avx2(&mut blocked, &dz, &x, n) };
+        weight_gradient(&mut plain, &dz, &x, n, |_, _| true);
+        assert_eq!(blocked, plain);
     }
 }
