@@ -167,13 +167,13 @@ impl FusedGat {
             // SAFETY: the CPU supports AVX2, checked just above.
             return unsafe { self.forward_group_avx2(p, nodes, b, n, first) };
         }
-        self.forward_group(p, nodes, b, n, first)
+        self.forward_group(p, nodes, b, n, first, false)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn forward_group_avx2(&self, p: &[f32], nodes: &[f32], b: usize, n: usize, first: usize) -> Group {
-        self.forward_group(p, nodes, b, n, first)
+        self.forward_group(p, nodes, b, n, first, true)
     }
 
     /// [`FusedGat::backward_group`], compiled for AVX2 where the CPU has it.
@@ -193,8 +193,9 @@ impl FusedGat {
     }
 
     /// Loads graphs `first..first + 8` (zero-padded past `b`) and runs the forward pass.
+    /// `avx2`: the CPU has AVX2 (see [`FusedGat::backward_group`]).
     #[inline(always)]
-    fn forward_group(&self, p: &[f32], nodes: &[f32], b: usize, n: usize, first: usize) -> Group {
+    fn forward_group(&self, p: &[f32], nodes: &[f32], b: usize, n: usize, first: usize, avx2: bool) -> Group {
         let (mut scratch, mut h0) = (Vec::new(), Vec::new());
         load_vectors(nodes, b, n * NODE_FEATURES, first, &mut scratch, &mut h0);
         let mut h = vec![h0];
@@ -220,7 +221,7 @@ impl FusedGat {
                 }
             }
             let (mut merged, att) =
-                GatAttention::new(shape.concat).forward_group(&z, shape.vectors(p), shape.dims(n));
+                GatAttention::new(shape.concat).forward_group(&z, shape.vectors(p), shape.dims(n), avx2);
             let width = shape.width();
             let bias = &p[shape.bias()..shape.bias() + width];
             // On plain lane arrays: in `wide`'s two-half vectors this loop
@@ -293,6 +294,7 @@ impl FusedGat {
                 shape.vectors(p),
                 shape.dims(n),
                 &mut grads,
+                avx2,
             );
             for (d, s) in dp[shape.a_src()..shape.a_dst()].iter_mut().zip(&grads.src) {
                 *d += *s;

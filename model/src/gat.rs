@@ -291,6 +291,90 @@ fn group_attention(z: &[L], a: Vectors, d: Dims) -> GroupAttention {
     GroupAttention { alpha }
 }
 
+/// Every `step`-th element from `first`: a weight or row of each term of a
+/// weighted sum.
+#[derive(Clone, Copy)]
+struct Strided {
+    first: usize,
+    step: usize,
+}
+
+/// `out[j] += sum_t w[t] * row_t[j]` over `count` terms, in their order: the
+/// weights `w[weights.first + t * weights.step]`, the rows of `out.len()`
+/// values from `rows.first + t * rows.step`. In AVX2 intrinsics where `avx2`
+/// (a multiply then an add, as here: the same values bit for bit); the
+/// compiler's own vectorisation of this loop over `[f32; 8]` rows changed
+/// from build to build, at times into byte-mask shuffles.
+#[inline(always)]
+fn weighted_rows(
+    avx2: bool,
+    out: &mut [L],
+    w: &[L],
+    weights: Strided,
+    rows_of: &[L],
+    rows: Strided,
+    count: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: `avx2` is set on the AVX2 paths only, after the CPU's check.
+        return unsafe { weighted_rows_avx2(out, w, weights, rows_of, rows, count) };
+    }
+    let _ = avx2;
+    let f = out.len();
+    for t in 0..count {
+        let wt = w[weights.first + t * weights.step];
+        let first = rows.first + t * rows.step;
+        for (o, x) in out.iter_mut().zip(&rows_of[first..first + f]) {
+            fma_lanes(o, &wt, x);
+        }
+    }
+}
+
+/// [`weighted_rows`] in AVX2: four columns of `out` held in registers while
+/// the terms pass, then the columns left one at a time.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn weighted_rows_avx2(
+    out: &mut [L],
+    w: &[L],
+    weights: Strided,
+    rows_of: &[L],
+    rows: Strided,
+    count: usize,
+) {
+    use std::arch::x86_64::*;
+    const COLS: usize = 4;
+    let f = out.len();
+    let blocked = f - f % COLS;
+    for j0 in (0..blocked).step_by(COLS) {
+        let mut acc = [_mm256_setzero_ps(); COLS];
+        for (b, acc) in acc.iter_mut().enumerate() {
+            *acc = _mm256_loadu_ps(out[j0 + b].as_ptr());
+        }
+        for t in 0..count {
+            let wt = _mm256_loadu_ps(w[weights.first + t * weights.step].as_ptr());
+            let row = &rows_of[rows.first + t * rows.step + j0..][..COLS];
+            for (acc, x) in acc.iter_mut().zip(row) {
+                *acc = _mm256_add_ps(*acc, _mm256_mul_ps(wt, _mm256_loadu_ps(x.as_ptr())));
+            }
+        }
+        for (b, acc) in acc.iter().enumerate() {
+            _mm256_storeu_ps(out[j0 + b].as_mut_ptr(), *acc);
+        }
+    }
+    for j in blocked..f {
+        let mut acc = _mm256_loadu_ps(out[j].as_ptr());
+        for t in 0..count {
+            let wt = _mm256_loadu_ps(w[weights.first + t * weights.step].as_ptr());
+            let x = _mm256_loadu_ps(rows_of[rows.first + t * rows.step + j].as_ptr());
+            acc = _mm256_add_ps(acc, _mm256_mul_ps(wt, x));
+        }
+        _mm256_storeu_ps(out[j].as_mut_ptr(), acc);
+    }
+}
+
 impl GatAttention {
     pub(crate) fn new(concat: bool) -> Self {
         Self {
@@ -308,20 +392,26 @@ impl GatAttention {
     }
 
     /// The merged output of one group (`[N, W]` per lane) and its attention.
+    ///
+    /// `avx2`: the CPU has AVX2 (the weighted sums then run in its intrinsics).
     #[inline(always)]
-    pub(crate) fn forward_group(&self, z: &[V], a: Vectors, d: Dims) -> (Vec<V>, GroupAttention) {
+    pub(crate) fn forward_group(&self, z: &[V], a: Vectors, d: Dims, avx2: bool) -> (Vec<V>, GroupAttention) {
         let z = lanes(z);
         let att = group_attention(z, a, d);
         let mut mixed = vec![V::ZERO; d.n * d.h * d.f];
         let m = lanes_mut(&mut mixed);
-        for v in 0..d.n {
-            for u in 0..d.n {
-                for k in 0..d.h {
-                    let w = att.alpha[d.edge(v, u, k)];
-                    for (m, z) in m[d.row(u, k)].iter_mut().zip(&z[d.row(v, k)]) {
-                        fma_lanes(m, &w, z);
-                    }
-                }
+        // `h'_u = sum_v alpha_vu z_v`, the sources in order.
+        for u in 0..d.n {
+            for k in 0..d.h {
+                let weights = Strided {
+                    first: u * d.h + k,
+                    step: d.n * d.h,
+                };
+                let rows = Strided {
+                    first: k * d.f,
+                    step: d.h * d.f,
+                };
+                weighted_rows(avx2, &mut m[d.row(u, k)], &att.alpha, weights, z, rows, d.n);
             }
         }
         if self.concat {
@@ -355,6 +445,7 @@ impl GatAttention {
         a: Vectors,
         d: Dims,
         grads: &mut VectorGrads,
+        avx2: bool,
     ) -> Vec<V> {
         let (z, g) = (lanes(z), lanes(g));
         // The gradient of every head's mix: the merge's backward.
@@ -377,16 +468,30 @@ impl GatAttention {
         let dz = lanes_mut(&mut dz_out);
         let mut dalpha = vec![ZERO; d.n * d.n * d.h];
         for v in 0..d.n {
-            for u in 0..d.n {
-                for k in 0..d.h {
-                    let i = d.edge(v, u, k);
-                    let (w, mut sum) = (att.alpha[i], ZERO);
-                    let rows = dz[d.row(v, k)].iter_mut().zip(&z[d.row(v, k)]);
-                    for ((dz, z), gu) in rows.zip(&g_mixed[d.row(u, k)]) {
-                        fma_lanes(dz, &w, gu);
+            for k in 0..d.h {
+                let weights = Strided {
+                    first: v * d.n * d.h + k,
+                    step: d.h,
+                };
+                let rows = Strided {
+                    first: k * d.f,
+                    step: d.h * d.f,
+                };
+                weighted_rows(
+                    avx2,
+                    &mut dz[d.row(v, k)],
+                    &att.alpha,
+                    weights,
+                    &g_mixed,
+                    rows,
+                    d.n,
+                );
+                for u in 0..d.n {
+                    let mut sum = ZERO;
+                    for (z, gu) in z[d.row(v, k)].iter().zip(&g_mixed[d.row(u, k)]) {
                         fma_lanes(&mut sum, z, gu);
                     }
-                    dalpha[i] = sum;
+                    dalpha[d.edge(v, u, k)] = sum;
                 }
             }
         }
@@ -443,13 +548,13 @@ impl GatAttention {
             // SAFETY: the CPU supports AVX2, checked just above.
             return unsafe { self.forward_group_avx2(z, a, d) };
         }
-        self.forward_group(z, a, d)
+        self.forward_group(z, a, d, false)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn forward_group_avx2(&self, z: &[V], a: Vectors, d: Dims) -> (Vec<V>, GroupAttention) {
-        self.forward_group(z, a, d)
+        self.forward_group(z, a, d, true)
     }
 
     /// [`GatAttention::backward_group`], compiled for AVX2 where the CPU has it.
@@ -467,7 +572,7 @@ impl GatAttention {
             // SAFETY: the CPU supports AVX2, checked just above.
             return unsafe { self.backward_group_avx2(z, att, g, a, d, grads) };
         }
-        self.backward_group(z, att, g, a, d, grads)
+        self.backward_group(z, att, g, a, d, grads, false)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -481,7 +586,7 @@ impl GatAttention {
         d: Dims,
         grads: &mut VectorGrads,
     ) -> Vec<V> {
-        self.backward_group(z, att, g, a, d, grads)
+        self.backward_group(z, att, g, a, d, grads, true)
     }
 }
 
@@ -642,6 +747,34 @@ mod tests {
     /// Values and all three gradients equal the op-by-op network's, with
     /// concatenated and averaged heads, for a batch that is not a whole
     /// number of groups.
+    /// Widths with columns outside the blocks of four.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_weighted_rows_in_intrinsics_are_the_plain_ones_bit_for_bit() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return; // the plain sum is the only one there
+        }
+        let lanes_of = |len: usize, salt: f32| -> Vec<L> {
+            (0..len)
+                .map(|j| std::array::from_fn(|l| ((j * LANES + l) as f32 * 0.43 + salt).cos()))
+                .collect()
+        };
+        let (count, f) = (6, 11);
+        let (w, rows_of) = (lanes_of(3 * count + 1, 1.0), lanes_of(2 * f * count, 2.0));
+        let (weights, rows) = (
+            Strided { first: 1, step: 3 },
+            Strided {
+                first: 3,
+                step: 2 * f - 1,
+            },
+        );
+        let mut ours = lanes_of(f, 3.0);
+        let mut plain = ours.clone();
+        weighted_rows(true, &mut ours, &w, weights, &rows_of, rows, count);
+        weighted_rows(false, &mut plain, &w, weights, &rows_of, rows, count);
+        assert_eq!(ours, plain);
+    }
+
     #[test]
     fn the_fused_attention_is_the_op_by_op_one() {
         let dev = Device::Cpu;
