@@ -322,16 +322,15 @@ impl FusedGat {
             let w = &p[shape.offset..shape.a_src()];
             let mut dx = vec![V::ZERO; n * inp];
             let dxl = lanes_mut(&mut dx);
-            for v in 0..n {
-                let dzv = &dzl[v * hf..(v + 1) * hf];
-                for (i, dxi) in dxl[v * inp..(v + 1) * inp].iter_mut().enumerate() {
-                    let mut acc = ZERO;
-                    for (r, d) in dzv.iter().enumerate() {
-                        fma_scalar(&mut acc, w[r * inp + i], d);
-                    }
-                    *dxi = acc;
-                }
+            #[cfg(target_arch = "x86_64")]
+            if avx2 {
+                // SAFETY: `avx2` is set on the AVX2 path only, after the CPU's check.
+                unsafe { input_gradient_avx2(dxl, w, dzl, n) };
+            } else {
+                input_gradient(dxl, w, dzl, n, 0);
             }
+            #[cfg(not(target_arch = "x86_64"))]
+            input_gradient(dxl, w, dzl, n, 0);
             dh = dx;
         }
     }
@@ -398,6 +397,51 @@ unsafe fn weight_gradient_avx2(dw: &mut [L], dz: &[L], x: &[L], n: usize) {
     weight_gradient(dw, dz, x, n, |r, i| r >= rows || i >= cols);
 }
 
+/// `dx[v][i] = sum_r w[r][i] * dz[v][r]` for the inputs `i >= from`, each
+/// sum's terms in the order of `r`.
+#[inline(always)]
+fn input_gradient(dx: &mut [L], w: &[f32], dz: &[L], n: usize, from: usize) {
+    let (inp, hf) = (dx.len() / n, dz.len() / n);
+    for v in 0..n {
+        let dzv = &dz[v * hf..(v + 1) * hf];
+        for i in from..inp {
+            let mut acc = ZERO;
+            for (r, d) in dzv.iter().enumerate() {
+                fma_scalar(&mut acc, w[r * inp + i], d);
+            }
+            dx[v * inp + i] = acc;
+        }
+    }
+}
+
+/// [`input_gradient`] in AVX2: six inputs' sums side by side (one chain of
+/// dependent adds each, where one at a time the chain was the whole loop),
+/// the inputs left one at a time; the same values bit for bit.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn input_gradient_avx2(dx: &mut [L], w: &[f32], dz: &[L], n: usize) {
+    use std::arch::x86_64::*;
+    const COLS: usize = 6;
+    let (inp, hf) = (dx.len() / n, dz.len() / n);
+    let blocked = inp - inp % COLS;
+    for v in 0..n {
+        for i0 in (0..blocked).step_by(COLS) {
+            let mut acc = [_mm256_setzero_ps(); COLS];
+            for r in 0..hf {
+                let d = _mm256_loadu_ps(dz[v * hf + r].as_ptr());
+                for (b, acc) in acc.iter_mut().enumerate() {
+                    *acc = _mm256_add_ps(*acc, _mm256_mul_ps(_mm256_set1_ps(w[r * inp + i0 + b]), d));
+                }
+            }
+            for (b, acc) in acc.iter().enumerate() {
+                _mm256_storeu_ps(dx[v * inp + i0 + b].as_mut_ptr(), *acc);
+            }
+        }
+    }
+    input_gradient(dx, w, dz, n, blocked);
+}
+
 impl GroupedNetwork for FusedGat {
     const NAME: &'static str = "fused-gat";
     type Group = Group;
@@ -455,6 +499,25 @@ mod tests {
         // SAFETY: the CPU supports AVX2, checked above.
         unsafe { weight_gradient_avx2(&mut blocked, &dz, &x, n) };
         weight_gradient(&mut plain, &dz, &x, n, |_, _| true);
+        assert_eq!(blocked, plain);
+    }
+
+    /// Widths that leave inputs outside the blocks of six.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_blocked_input_gradient_is_the_plain_one_bit_for_bit() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return; // the plain sum is the only one there
+        }
+        let (n, hf, inp) = (4, 9, 14);
+        let dz: Vec<L> = (0..n * hf)
+            .map(|j| std::array::from_fn(|l| ((j * LANES + l) as f32 * 0.29).sin()))
+            .collect();
+        let w: Vec<f32> = (0..hf * inp).map(|j| (j as f32 * 0.71).cos()).collect();
+        let (mut blocked, mut plain) = (vec![ZERO; n * inp], vec![ZERO; n * inp]);
+        // SAFETY: the CPU supports AVX2, checked above.
+        unsafe { input_gradient_avx2(&mut blocked, &w, &dz, n) };
+        input_gradient(&mut plain, &w, &dz, n, 0);
         assert_eq!(blocked, plain);
     }
 }

@@ -375,6 +375,64 @@ unsafe fn weighted_rows_avx2(
     }
 }
 
+/// `out[at.first + t * at.step] = x . row_t` over `count` rows (of
+/// `x.len()` values from `rows.first + t * rows.step`), each dot's terms in
+/// order; in AVX2 intrinsics where `avx2`, four dots side by side, the same
+/// values bit for bit.
+#[inline(always)]
+fn row_dots(avx2: bool, out: &mut [L], at: Strided, x: &[L], rows_of: &[L], rows: Strided, count: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: `avx2` is set on the AVX2 paths only, after the CPU's check.
+        return unsafe { row_dots_avx2(out, at, x, rows_of, rows, count) };
+    }
+    let _ = avx2;
+    row_dots_from(out, at, x, rows_of, rows, 0..count);
+}
+
+/// [`row_dots`] of the rows `terms`, one at a time.
+#[inline(always)]
+fn row_dots_from(
+    out: &mut [L],
+    at: Strided,
+    x: &[L],
+    rows_of: &[L],
+    rows: Strided,
+    terms: std::ops::Range<usize>,
+) {
+    for t in terms {
+        let first = rows.first + t * rows.step;
+        let mut sum = ZERO;
+        for (x, r) in x.iter().zip(&rows_of[first..first + x.len()]) {
+            fma_lanes(&mut sum, x, r);
+        }
+        out[at.first + t * at.step] = sum;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn row_dots_avx2(out: &mut [L], at: Strided, x: &[L], rows_of: &[L], rows: Strided, count: usize) {
+    use std::arch::x86_64::*;
+    const SIDE: usize = 4;
+    let blocked = count - count % SIDE;
+    for t0 in (0..blocked).step_by(SIDE) {
+        let mut acc = [_mm256_setzero_ps(); SIDE];
+        for (j, xj) in x.iter().enumerate() {
+            let xj = _mm256_loadu_ps(xj.as_ptr());
+            for (b, acc) in acc.iter_mut().enumerate() {
+                let r = _mm256_loadu_ps(rows_of[rows.first + (t0 + b) * rows.step + j].as_ptr());
+                *acc = _mm256_add_ps(*acc, _mm256_mul_ps(xj, r));
+            }
+        }
+        for (b, acc) in acc.iter().enumerate() {
+            _mm256_storeu_ps(out[at.first + (t0 + b) * at.step].as_mut_ptr(), *acc);
+        }
+    }
+    row_dots_from(out, at, x, rows_of, rows, blocked..count);
+}
+
 impl GatAttention {
     pub(crate) fn new(concat: bool) -> Self {
         Self {
@@ -486,13 +544,11 @@ impl GatAttention {
                     rows,
                     d.n,
                 );
-                for u in 0..d.n {
-                    let mut sum = ZERO;
-                    for (z, gu) in z[d.row(v, k)].iter().zip(&g_mixed[d.row(u, k)]) {
-                        fma_lanes(&mut sum, z, gu);
-                    }
-                    dalpha[d.edge(v, u, k)] = sum;
-                }
+                let edges = Strided {
+                    first: d.edge(v, 0, k),
+                    step: d.h,
+                };
+                row_dots(avx2, &mut dalpha, edges, &z[d.row(v, k)], &g_mixed, rows, d.n);
             }
         }
         // Through the softmax over v and the LeakyReLU, to the two scores.
@@ -772,6 +828,33 @@ mod tests {
         let mut plain = ours.clone();
         weighted_rows(true, &mut ours, &w, weights, &rows_of, rows, count);
         weighted_rows(false, &mut plain, &w, weights, &rows_of, rows, count);
+        assert_eq!(ours, plain);
+    }
+
+    /// A count of rows outside the blocks of four.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_row_dots_in_intrinsics_are_the_plain_ones_bit_for_bit() {
+        if !std::arch::is_x86_feature_detected!("avx2") {
+            return; // the plain dots are the only ones there
+        }
+        let lanes_of = |len: usize, salt: f32| -> Vec<L> {
+            (0..len)
+                .map(|j| std::array::from_fn(|l| ((j * LANES + l) as f32 * 0.53 + salt).sin()))
+                .collect()
+        };
+        let (count, f) = (7, 10);
+        let (x, rows_of) = (lanes_of(f, 1.0), lanes_of(3 * f * count, 2.0));
+        let (at, rows) = (
+            Strided { first: 2, step: 3 },
+            Strided {
+                first: 5,
+                step: 3 * f - 2,
+            },
+        );
+        let (mut ours, mut plain) = (vec![ZERO; 3 * count], vec![ZERO; 3 * count]);
+        row_dots(true, &mut ours, at, &x, &rows_of, rows, count);
+        row_dots(false, &mut plain, at, &x, &rows_of, rows, count);
         assert_eq!(ours, plain);
     }
 
