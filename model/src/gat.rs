@@ -495,6 +495,7 @@ impl GatAttention {
     /// `da_src`, `da_dst`, the attention vectors', from `g`, the merged
     /// output's.
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn backward_group(
         &self,
         z: &[V],
@@ -800,23 +801,23 @@ mod tests {
         }
     }
 
-    /// Values and all three gradients equal the op-by-op network's, with
-    /// concatenated and averaged heads, for a batch that is not a whole
-    /// number of groups.
-    /// Widths with columns outside the blocks of four.
+    /// `len` lanes of distinct values, from `salt`.
+    fn test_lanes(len: usize, salt: f32) -> Vec<L> {
+        (0..len)
+            .map(|j| std::array::from_fn(|l| ((j * LANES + l) as f32 * 0.43 + salt).cos()))
+            .collect()
+    }
+
+    /// The weighted rows and the dots in intrinsics, on widths and counts
+    /// outside their blocks of four.
     #[cfg(target_arch = "x86_64")]
     #[test]
-    fn the_weighted_rows_in_intrinsics_are_the_plain_ones_bit_for_bit() {
+    fn the_attention_kernels_in_intrinsics_are_the_plain_ones_bit_for_bit() {
         if !std::arch::is_x86_feature_detected!("avx2") {
-            return; // the plain sum is the only one there
+            return; // the plain loops are the only ones there
         }
-        let lanes_of = |len: usize, salt: f32| -> Vec<L> {
-            (0..len)
-                .map(|j| std::array::from_fn(|l| ((j * LANES + l) as f32 * 0.43 + salt).cos()))
-                .collect()
-        };
         let (count, f) = (6, 11);
-        let (w, rows_of) = (lanes_of(3 * count + 1, 1.0), lanes_of(2 * f * count, 2.0));
+        let (w, rows_of) = (test_lanes(3 * count + 1, 1.0), test_lanes(2 * f * count, 2.0));
         let (weights, rows) = (
             Strided { first: 1, step: 3 },
             Strided {
@@ -824,27 +825,15 @@ mod tests {
                 step: 2 * f - 1,
             },
         );
-        let mut ours = lanes_of(f, 3.0);
+        let mut ours = test_lanes(f, 3.0);
         let mut plain = ours.clone();
         weighted_rows(true, &mut ours, &w, weights, &rows_of, rows, count);
         weighted_rows(false, &mut plain, &w, weights, &rows_of, rows, count);
         assert_eq!(ours, plain);
-    }
 
-    /// A count of rows outside the blocks of four.
-    #[cfg(target_arch = "x86_64")]
-    #[test]
-    fn the_row_dots_in_intrinsics_are_the_plain_ones_bit_for_bit() {
-        if !std::arch::is_x86_feature_detected!("avx2") {
-            return; // the plain dots are the only ones there
-        }
-        let lanes_of = |len: usize, salt: f32| -> Vec<L> {
-            (0..len)
-                .map(|j| std::array::from_fn(|l| ((j * LANES + l) as f32 * 0.53 + salt).sin()))
-                .collect()
-        };
+        // Dots: a count of rows outside the blocks of four.
         let (count, f) = (7, 10);
-        let (x, rows_of) = (lanes_of(f, 1.0), lanes_of(3 * f * count, 2.0));
+        let (x, rows_of) = (test_lanes(f, 1.0), test_lanes(3 * f * count, 2.0));
         let (at, rows) = (
             Strided { first: 2, step: 3 },
             Strided {
@@ -858,6 +847,9 @@ mod tests {
         assert_eq!(ours, plain);
     }
 
+    /// Values and all three gradients equal the op-by-op network's, with
+    /// concatenated and averaged heads, for a batch that is not a whole
+    /// number of groups.
     #[test]
     fn the_fused_attention_is_the_op_by_op_one() {
         let dev = Device::Cpu;
