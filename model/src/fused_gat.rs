@@ -20,7 +20,7 @@ use crate::config::Activation;
 use crate::fused::{eq19_readout, eq19_readout_back, matvec_acc};
 use crate::gat::{Dims, GatAttention, GroupAttention, VectorGrads, Vectors};
 use crate::lanes::{
-    fma_lanes, fma_scalar, lanes, lanes_mut, load_vectors, GroupedNetwork, GroupedOp, L, LANES, ZERO,
+    fma_lanes, fma_scalar, lanes, lanes_mut, load_vectors, Avx2, GroupedNetwork, GroupedOp, L, LANES, ZERO,
 };
 
 /// One layer's place in the flat parameters: its projection `[H * F, in]`
@@ -163,39 +163,55 @@ impl FusedGat {
     /// the arithmetic, and so every result, is the same on either path.
     fn forward_group_fast(&self, p: &[f32], nodes: &[f32], b: usize, n: usize, first: usize) -> Group {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2, checked just above.
-            return unsafe { self.forward_group_avx2(p, nodes, b, n, first) };
+        if let Some(avx2) = Avx2::detect() {
+            // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
+            return unsafe { self.forward_group_avx2(p, nodes, b, n, first, avx2) };
         }
-        self.forward_group(p, nodes, b, n, first, false)
+        self.forward_group(p, nodes, b, n, first, None)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn forward_group_avx2(&self, p: &[f32], nodes: &[f32], b: usize, n: usize, first: usize) -> Group {
-        self.forward_group(p, nodes, b, n, first, true)
+    unsafe fn forward_group_avx2(
+        &self,
+        p: &[f32],
+        nodes: &[f32],
+        b: usize,
+        n: usize,
+        first: usize,
+        avx2: Avx2,
+    ) -> Group {
+        self.forward_group(p, nodes, b, n, first, Some(avx2))
     }
 
     /// [`FusedGat::backward_group`], compiled for AVX2 where the CPU has it.
     fn backward_group_fast(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [V]) {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2, checked just above.
-            return unsafe { self.backward_group_avx2(p, g, dr, dp) };
+        if let Some(avx2) = Avx2::detect() {
+            // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
+            return unsafe { self.backward_group_avx2(p, g, dr, dp, avx2) };
         }
-        self.backward_group(p, g, dr, dp, false)
+        self.backward_group(p, g, dr, dp, None)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn backward_group_avx2(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [V]) {
-        self.backward_group(p, g, dr, dp, true)
+    unsafe fn backward_group_avx2(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [V], avx2: Avx2) {
+        self.backward_group(p, g, dr, dp, Some(avx2))
     }
 
     /// Loads graphs `first..first + 8` (zero-padded past `b`) and runs the forward pass.
-    /// `avx2`: the CPU has AVX2 (see [`FusedGat::backward_group`]).
+    /// Given `avx2`, the attention's sums run in AVX2 intrinsics.
     #[inline(always)]
-    fn forward_group(&self, p: &[f32], nodes: &[f32], b: usize, n: usize, first: usize, avx2: bool) -> Group {
+    fn forward_group(
+        &self,
+        p: &[f32],
+        nodes: &[f32],
+        b: usize,
+        n: usize,
+        first: usize,
+        avx2: Option<Avx2>,
+    ) -> Group {
         let (mut scratch, mut h0) = (Vec::new(), Vec::new());
         load_vectors(nodes, b, n * NODE_FEATURES, first, &mut scratch, &mut h0);
         let mut h = vec![h0];
@@ -221,7 +237,7 @@ impl FusedGat {
                 }
             }
             let (mut merged, att) =
-                GatAttention::new(shape.concat).forward_group(&z, shape.vectors(p), shape.dims(n), avx2);
+                GatAttention::with(shape.concat, avx2).forward_group(&z, shape.vectors(p), shape.dims(n));
             let width = shape.width();
             let bias = &p[shape.bias()..shape.bias() + width];
             // On plain lane arrays: in `wide`'s two-half vectors this loop
@@ -258,10 +274,10 @@ impl FusedGat {
     }
 
     /// Accumulates the parameter gradients of one group into `dp` (lanes).
-    /// `avx2`: the CPU has AVX2 (the weight gradient then runs in its
-    /// intrinsics).
+    /// Given `avx2`, the attention's and the projection's sums run in AVX2
+    /// intrinsics.
     #[inline(always)]
-    fn backward_group(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [V], avx2: bool) {
+    fn backward_group(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [V], avx2: Option<Avx2>) {
         let (f, n) = (self.last_out(), g.n);
         let mut dh_last = vec![ZERO; n * f];
         eq19_readout_back(dr, &g.argmax, &g.argmin, n, f, &mut dh_last);
@@ -287,14 +303,13 @@ impl FusedGat {
                 src: vec![V::ZERO; hf],
                 dst: vec![V::ZERO; hf],
             };
-            let dz = GatAttention::new(shape.concat).backward_group(
+            let dz = GatAttention::with(shape.concat, avx2).backward_group(
                 &g.z[li],
                 &g.attention[li],
                 &dh,
                 shape.vectors(p),
                 shape.dims(n),
                 &mut grads,
-                avx2,
             );
             for (d, s) in dp[shape.a_src()..shape.a_dst()].iter_mut().zip(&grads.src) {
                 *d += *s;
@@ -306,40 +321,36 @@ impl FusedGat {
             // nodes in a register, and the input's where one is wanted (none
             // for the first layer, whose input is data).
             let (dzl, xl) = (lanes(&dz), lanes(x));
-            let dw = lanes_mut(&mut dp[shape.offset..shape.a_src()]);
-            #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: `avx2` is set on the AVX2 path only, after the CPU's check.
-                unsafe { weight_gradient_avx2(dw, dzl, xl, n) };
-            } else {
-                weight_gradient(dw, dzl, xl, n, |_, _| true);
-            }
-            #[cfg(not(target_arch = "x86_64"))]
-            weight_gradient(dw, dzl, xl, n, |_, _| true);
+            weight_gradient(avx2, lanes_mut(&mut dp[shape.offset..shape.a_src()]), dzl, xl, n);
             if li == 0 {
                 break;
             }
             let w = &p[shape.offset..shape.a_src()];
             let mut dx = vec![V::ZERO; n * inp];
-            let dxl = lanes_mut(&mut dx);
-            #[cfg(target_arch = "x86_64")]
-            if avx2 {
-                // SAFETY: `avx2` is set on the AVX2 path only, after the CPU's check.
-                unsafe { input_gradient_avx2(dxl, w, dzl, n) };
-            } else {
-                input_gradient(dxl, w, dzl, n, 0);
-            }
-            #[cfg(not(target_arch = "x86_64"))]
-            input_gradient(dxl, w, dzl, n, 0);
+            input_gradient(avx2, lanes_mut(&mut dx), w, dzl, n);
             dh = dx;
         }
     }
 }
 
-/// `dw[r][i] += sum_v dz[v][r] * x[v][i]` for the weights `(r, i)` that
-/// `which` picks, each weight's terms in node order.
+/// `dw[r][i] += sum_v dz[v][r] * x[v][i]`, each weight's terms in node
+/// order; register-blocked in AVX2 intrinsics given `avx2`, the same values
+/// bit for bit.
 #[inline(always)]
-fn weight_gradient(dw: &mut [L], dz: &[L], x: &[L], n: usize, which: impl Fn(usize, usize) -> bool) {
+fn weight_gradient(avx2: Option<Avx2>, dw: &mut [L], dz: &[L], x: &[L], n: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2.is_some() {
+        // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
+        return unsafe { weight_gradient_avx2(dw, dz, x, n) };
+    }
+    let _ = avx2;
+    weight_gradient_of(dw, dz, x, n, |_, _| true);
+}
+
+/// [`weight_gradient`]'s plain loop, for the weights `(r, i)` that `which`
+/// picks.
+#[inline(always)]
+fn weight_gradient_of(dw: &mut [L], dz: &[L], x: &[L], n: usize, which: impl Fn(usize, usize) -> bool) {
     let (hf, inp) = (dz.len() / n, x.len() / n);
     for r in 0..hf {
         for i in (0..inp).filter(|&i| which(r, i)) {
@@ -394,13 +405,26 @@ unsafe fn weight_gradient_avx2(dw: &mut [L], dz: &[L], x: &[L], n: usize) {
             }
         }
     }
-    weight_gradient(dw, dz, x, n, |r, i| r >= rows || i >= cols);
+    weight_gradient_of(dw, dz, x, n, |r, i| r >= rows || i >= cols);
 }
 
-/// `dx[v][i] = sum_r w[r][i] * dz[v][r]` for the inputs `i >= from`, each
-/// sum's terms in the order of `r`.
+/// `dx[v][i] = sum_r w[r][i] * dz[v][r]`, each sum's terms in the order of
+/// `r`; six inputs at a time in AVX2 intrinsics given `avx2`, the same
+/// values bit for bit.
 #[inline(always)]
-fn input_gradient(dx: &mut [L], w: &[f32], dz: &[L], n: usize, from: usize) {
+fn input_gradient(avx2: Option<Avx2>, dx: &mut [L], w: &[f32], dz: &[L], n: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2.is_some() {
+        // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
+        return unsafe { input_gradient_avx2(dx, w, dz, n) };
+    }
+    let _ = avx2;
+    input_gradient_from(dx, w, dz, n, 0);
+}
+
+/// [`input_gradient`]'s plain loop, for the inputs `i >= from`.
+#[inline(always)]
+fn input_gradient_from(dx: &mut [L], w: &[f32], dz: &[L], n: usize, from: usize) {
     let (inp, hf) = (dx.len() / n, dz.len() / n);
     for v in 0..n {
         let dzv = &dz[v * hf..(v + 1) * hf];
@@ -439,7 +463,7 @@ unsafe fn input_gradient_avx2(dx: &mut [L], w: &[f32], dz: &[L], n: usize) {
             }
         }
     }
-    input_gradient(dx, w, dz, n, blocked);
+    input_gradient_from(dx, w, dz, n, blocked);
 }
 
 impl GroupedNetwork for FusedGat {
@@ -484,9 +508,9 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_blocked_weight_gradient_is_the_plain_one_bit_for_bit() {
-        if !std::arch::is_x86_feature_detected!("avx2") {
+        let Some(avx2) = Avx2::detect() else {
             return; // the plain sum is the only one there
-        }
+        };
         let (n, hf, inp) = (5, 7, 13);
         let values = |len: usize, salt: f32| -> Vec<L> {
             (0..len)
@@ -496,9 +520,8 @@ mod tests {
         let (dz, x) = (values(n * hf, 1.0), values(n * inp, 2.0));
         let mut blocked = values(hf * inp, 3.0);
         let mut plain = blocked.clone();
-        // SAFETY: the CPU supports AVX2, checked above.
-        unsafe { weight_gradient_avx2(&mut blocked, &dz, &x, n) };
-        weight_gradient(&mut plain, &dz, &x, n, |_, _| true);
+        weight_gradient(Some(avx2), &mut blocked, &dz, &x, n);
+        weight_gradient(None, &mut plain, &dz, &x, n);
         assert_eq!(blocked, plain);
     }
 
@@ -506,18 +529,17 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_blocked_input_gradient_is_the_plain_one_bit_for_bit() {
-        if !std::arch::is_x86_feature_detected!("avx2") {
+        let Some(avx2) = Avx2::detect() else {
             return; // the plain sum is the only one there
-        }
+        };
         let (n, hf, inp) = (4, 9, 14);
         let dz: Vec<L> = (0..n * hf)
             .map(|j| std::array::from_fn(|l| ((j * LANES + l) as f32 * 0.29).sin()))
             .collect();
         let w: Vec<f32> = (0..hf * inp).map(|j| (j as f32 * 0.71).cos()).collect();
         let (mut blocked, mut plain) = (vec![ZERO; n * inp], vec![ZERO; n * inp]);
-        // SAFETY: the CPU supports AVX2, checked above.
-        unsafe { input_gradient_avx2(&mut blocked, &w, &dz, n) };
-        input_gradient(&mut plain, &w, &dz, n, 0);
+        input_gradient(Some(avx2), &mut blocked, &w, &dz, n);
+        input_gradient(None, &mut plain, &w, &dz, n);
         assert_eq!(blocked, plain);
     }
 }

@@ -19,7 +19,7 @@ use crate::config::{Activation, ModelConfig};
 use crate::fam_hgnn::Pass;
 use crate::lanes::{
     add_lanes, exp_lanes, fma_lanes, fma_scalar, lanes, lanes_mut, load_vectors, mul_lanes, store_vectors,
-    zip_lanes, L, LANES, ZERO,
+    zip_lanes, Avx2, L, LANES, ZERO,
 };
 use crate::ops;
 use crate::params::{xavier_uniform, ActValues, ParamSet};
@@ -177,6 +177,9 @@ impl GatLayer {
 /// build without `target-cpu`, `wide`'s own vectors run as two halves.
 pub(crate) struct GatAttention {
     concat: bool,
+    /// Where the CPU runs AVX2: the weighted sums and dots then run in its
+    /// intrinsics.
+    avx2: Option<Avx2>,
     /// The forward pass's attention of every group, for the backward of the
     /// same application (each application builds its own op).
     cache: std::sync::Mutex<Option<Vec<GroupAttention>>>,
@@ -301,13 +304,13 @@ struct Strided {
 
 /// `out[j] += sum_t w[t] * row_t[j]` over `count` terms, in their order: the
 /// weights `w[weights.first + t * weights.step]`, the rows of `out.len()`
-/// values from `rows.first + t * rows.step`. In AVX2 intrinsics where `avx2`
+/// values from `rows.first + t * rows.step`. In AVX2 intrinsics given `avx2`
 /// (a multiply then an add, as here: the same values bit for bit); the
 /// compiler's own vectorisation of this loop over `[f32; 8]` rows changed
 /// from build to build, at times into byte-mask shuffles.
 #[inline(always)]
 fn weighted_rows(
-    avx2: bool,
+    avx2: Option<Avx2>,
     out: &mut [L],
     w: &[L],
     weights: Strided,
@@ -316,8 +319,8 @@ fn weighted_rows(
     count: usize,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if avx2 {
-        // SAFETY: `avx2` is set on the AVX2 paths only, after the CPU's check.
+    if avx2.is_some() {
+        // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
         return unsafe { weighted_rows_avx2(out, w, weights, rows_of, rows, count) };
     }
     let _ = avx2;
@@ -377,13 +380,21 @@ unsafe fn weighted_rows_avx2(
 
 /// `out[at.first + t * at.step] = x . row_t` over `count` rows (of
 /// `x.len()` values from `rows.first + t * rows.step`), each dot's terms in
-/// order; in AVX2 intrinsics where `avx2`, four dots side by side, the same
+/// order; in AVX2 intrinsics given `avx2`, four dots side by side, the same
 /// values bit for bit.
 #[inline(always)]
-fn row_dots(avx2: bool, out: &mut [L], at: Strided, x: &[L], rows_of: &[L], rows: Strided, count: usize) {
+fn row_dots(
+    avx2: Option<Avx2>,
+    out: &mut [L],
+    at: Strided,
+    x: &[L],
+    rows_of: &[L],
+    rows: Strided,
+    count: usize,
+) {
     #[cfg(target_arch = "x86_64")]
-    if avx2 {
-        // SAFETY: `avx2` is set on the AVX2 paths only, after the CPU's check.
+    if avx2.is_some() {
+        // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
         return unsafe { row_dots_avx2(out, at, x, rows_of, rows, count) };
     }
     let _ = avx2;
@@ -435,8 +446,14 @@ unsafe fn row_dots_avx2(out: &mut [L], at: Strided, x: &[L], rows_of: &[L], rows
 
 impl GatAttention {
     pub(crate) fn new(concat: bool) -> Self {
+        Self::with(concat, Avx2::detect())
+    }
+
+    /// The op of a caller that checked the CPU already (`None`: the plain loops).
+    pub(crate) fn with(concat: bool, avx2: Option<Avx2>) -> Self {
         Self {
             concat,
+            avx2,
             cache: Default::default(),
         }
     }
@@ -450,10 +467,8 @@ impl GatAttention {
     }
 
     /// The merged output of one group (`[N, W]` per lane) and its attention.
-    ///
-    /// `avx2`: the CPU has AVX2 (the weighted sums then run in its intrinsics).
     #[inline(always)]
-    pub(crate) fn forward_group(&self, z: &[V], a: Vectors, d: Dims, avx2: bool) -> (Vec<V>, GroupAttention) {
+    pub(crate) fn forward_group(&self, z: &[V], a: Vectors, d: Dims) -> (Vec<V>, GroupAttention) {
         let z = lanes(z);
         let att = group_attention(z, a, d);
         let mut mixed = vec![V::ZERO; d.n * d.h * d.f];
@@ -469,7 +484,7 @@ impl GatAttention {
                     first: k * d.f,
                     step: d.h * d.f,
                 };
-                weighted_rows(avx2, &mut m[d.row(u, k)], &att.alpha, weights, z, rows, d.n);
+                weighted_rows(self.avx2, &mut m[d.row(u, k)], &att.alpha, weights, z, rows, d.n);
             }
         }
         if self.concat {
@@ -495,7 +510,6 @@ impl GatAttention {
     /// `da_src`, `da_dst`, the attention vectors', from `g`, the merged
     /// output's.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     pub(crate) fn backward_group(
         &self,
         z: &[V],
@@ -504,7 +518,6 @@ impl GatAttention {
         a: Vectors,
         d: Dims,
         grads: &mut VectorGrads,
-        avx2: bool,
     ) -> Vec<V> {
         let (z, g) = (lanes(z), lanes(g));
         // The gradient of every head's mix: the merge's backward.
@@ -537,7 +550,7 @@ impl GatAttention {
                     step: d.h * d.f,
                 };
                 weighted_rows(
-                    avx2,
+                    self.avx2,
                     &mut dz[d.row(v, k)],
                     &att.alpha,
                     weights,
@@ -549,7 +562,15 @@ impl GatAttention {
                     first: d.edge(v, 0, k),
                     step: d.h,
                 };
-                row_dots(avx2, &mut dalpha, edges, &z[d.row(v, k)], &g_mixed, rows, d.n);
+                row_dots(
+                    self.avx2,
+                    &mut dalpha,
+                    edges,
+                    &z[d.row(v, k)],
+                    &g_mixed,
+                    rows,
+                    d.n,
+                );
             }
         }
         // Through the softmax over v and the LeakyReLU, to the two scores.
@@ -601,17 +622,17 @@ impl GatAttention {
     /// arithmetic, and so every result, is the same on either path.
     fn forward_group_fast(&self, z: &[V], a: Vectors, d: Dims) -> (Vec<V>, GroupAttention) {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2, checked just above.
+        if self.avx2.is_some() {
+            // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
             return unsafe { self.forward_group_avx2(z, a, d) };
         }
-        self.forward_group(z, a, d, false)
+        self.forward_group(z, a, d)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn forward_group_avx2(&self, z: &[V], a: Vectors, d: Dims) -> (Vec<V>, GroupAttention) {
-        self.forward_group(z, a, d, true)
+        self.forward_group(z, a, d)
     }
 
     /// [`GatAttention::backward_group`], compiled for AVX2 where the CPU has it.
@@ -625,11 +646,11 @@ impl GatAttention {
         grads: &mut VectorGrads,
     ) -> Vec<V> {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2, checked just above.
+        if self.avx2.is_some() {
+            // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
             return unsafe { self.backward_group_avx2(z, att, g, a, d, grads) };
         }
-        self.backward_group(z, att, g, a, d, grads, false)
+        self.backward_group(z, att, g, a, d, grads)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -643,7 +664,7 @@ impl GatAttention {
         d: Dims,
         grads: &mut VectorGrads,
     ) -> Vec<V> {
-        self.backward_group(z, att, g, a, d, grads, true)
+        self.backward_group(z, att, g, a, d, grads)
     }
 }
 
@@ -813,9 +834,9 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn the_attention_kernels_in_intrinsics_are_the_plain_ones_bit_for_bit() {
-        if !std::arch::is_x86_feature_detected!("avx2") {
+        let Some(avx2) = Avx2::detect() else {
             return; // the plain loops are the only ones there
-        }
+        };
         let (count, f) = (6, 11);
         let (w, rows_of) = (test_lanes(3 * count + 1, 1.0), test_lanes(2 * f * count, 2.0));
         let (weights, rows) = (
@@ -827,8 +848,8 @@ mod tests {
         );
         let mut ours = test_lanes(f, 3.0);
         let mut plain = ours.clone();
-        weighted_rows(true, &mut ours, &w, weights, &rows_of, rows, count);
-        weighted_rows(false, &mut plain, &w, weights, &rows_of, rows, count);
+        weighted_rows(Some(avx2), &mut ours, &w, weights, &rows_of, rows, count);
+        weighted_rows(None, &mut plain, &w, weights, &rows_of, rows, count);
         assert_eq!(ours, plain);
 
         // Dots: a count of rows outside the blocks of four.
@@ -842,8 +863,8 @@ mod tests {
             },
         );
         let (mut ours, mut plain) = (vec![ZERO; 3 * count], vec![ZERO; 3 * count]);
-        row_dots(true, &mut ours, at, &x, &rows_of, rows, count);
-        row_dots(false, &mut plain, at, &x, &rows_of, rows, count);
+        row_dots(Some(avx2), &mut ours, at, &x, &rows_of, rows, count);
+        row_dots(None, &mut plain, at, &x, &rows_of, rows, count);
         assert_eq!(ours, plain);
     }
 

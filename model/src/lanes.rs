@@ -54,6 +54,25 @@ pub fn mul_lanes(a: L, b: L) -> L {
     zip_lanes(a, b, |x, y| x * y)
 }
 
+/// Proof that this CPU runs AVX2: only [`Avx2::detect`] builds one, after
+/// the CPU's check, so that a safe function handed one may call the AVX2
+/// kernels (`None` in its place takes the plain loops).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Avx2 {
+    _checked: (),
+}
+
+impl Avx2 {
+    /// `Some` where the CPU runs AVX2.
+    pub(crate) fn detect() -> Option<Self> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            return Some(Self { _checked: () });
+        }
+        None
+    }
+}
+
 /// `e^x`, lane by lane: `wide::f32x8::exp`, whose every step runs as two
 /// halves in a build without `target-cpu` (a third of GAT's forward pass
 /// was its softmax's exponential), in 256-bit instructions where the CPU
