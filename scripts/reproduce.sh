@@ -14,14 +14,20 @@
 # leaves its resumable state in results/experiments/<name>/unfinished/:
 # committed too, it lets the next session on another machine go on from there.
 #
+# Another recipe (--config, for instance configs/reliable.toml) trains the
+# same models into results/experiments-<its name>/ and runs no studies (they
+# are the paper config's); RESULTS.md shows its runs as a table of their own.
+#
 #   scripts/reproduce.sh [--quick] [--seeds K] [--models LIST] [--out DIR]
-#                        [--budget ITERATIONS] [--jobs J] [--study-seeds K] [--no-studies]
+#                        [--config FILE] [--budget ITERATIONS] [--jobs J]
+#                        [--study-seeds K] [--no-studies]
 #
 #   --quick          a short check (1 seed, 2 short iterations unless --budget, 10 episodes), minutes
 #   --seeds K        seeds per model (default 2)
 #   --models LIST    comma-separated models (default: all eight; see configs/paper.toml)
 #   --out DIR        where RESULTS.md, results/ and runs/ go (default: the repository)
-#   --budget N       iterations per run (default 300, the paper's; the same for every run)
+#   --config FILE    the recipe every run starts from (default configs/paper.toml)
+#   --budget N       iterations per run (default: the config's, 300 for the paper's; the same for every run)
 #   --jobs J         trainings in parallel (default: nproc)
 #   --study-seeds K  seeds of each readout, head-size and mixed-size run (default 3)
 #   --no-studies     only the models: no readout / embedding studies, no mixed-size training
@@ -34,7 +40,8 @@ models="fam-hgnn,hgnn,rgcn,fam-rgcn,gcn,fam-gcn,gat,mlp"
 out="$root"
 budget=
 jobs="$(nproc)"
-studies=1
+recipe="$root/configs/paper.toml"
+studies=
 study_seeds=3
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -42,6 +49,7 @@ while [ $# -gt 0 ]; do
     --seeds) seeds="$2"; shift 2 ;;
     --models) models="$2"; shift 2 ;;
     --out) out="$2"; shift 2 ;;
+    --config) recipe="$2"; shift 2 ;;
     --budget) budget="$2"; shift 2 ;;
     --jobs) jobs="$2"; shift 2 ;;
     --study-seeds) study_seeds="$2"; shift 2 ;;
@@ -50,9 +58,26 @@ while [ $# -gt 0 ]; do
     *) echo "reproduce.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
   esac
 done
-# The paper's 300 iterations, or two short ones for --quick, unless --budget says.
+[ -f "$recipe" ] || { echo "reproduce.sh: --config $recipe: no such file" >&2; exit 2; }
+recipe="$(cd "$(dirname "$recipe")" && pwd)/$(basename "$recipe")"
+# The paper's config trains into results/experiments/, another into a folder
+# named after it, without the studies.
+recipe_name=
+if [ "$recipe" != "$(cd "$root/configs" && pwd)/paper.toml" ]; then
+  recipe_name="$(basename "$recipe" .toml)"
+  case "$recipe_name" in ''|*[!A-Za-z0-9_-]*) echo "reproduce.sh: --config $recipe: name the file with letters, digits, '-' and '_'" >&2; exit 2 ;; esac
+  studies=0
+fi
+[ -n "$studies" ] || studies=1
+# The config's iterations (the paper's 300), or two short ones for --quick,
+# unless --budget says.
 if [ -z "$budget" ]; then
-  if [ "$quick" = 1 ]; then budget=2; else budget=300; fi
+  if [ "$quick" = 1 ]; then
+    budget=2
+  else
+    budget="$(awk -F' = ' '/^\[/ { t = $0; sub(/\].*/, "]", t) } t == "[ppo]" && $1 == "iterations" { print $2 + 0; exit }' "$recipe")"
+    [ -n "$budget" ] || budget=300
+  fi
 fi
 for v in "$seeds" "$budget" "$jobs" "$study_seeds"; do
   case "$v" in ''|*[!0-9]*|0) echo "reproduce.sh: --seeds, --budget, --jobs and --study-seeds must be positive numbers" >&2; exit 2 ;; esac
@@ -64,7 +89,8 @@ fi
 mkdir -p "$out"
 out="$(cd "$out" && pwd)"
 runs="$out/runs/reproduce"
-exp="$out/results/experiments"
+exp="$out/results/experiments${recipe_name:+-$recipe_name}"
+[ -z "$recipe_name" ] || runs="$runs-$recipe_name"
 mkdir -p "$runs" "$exp"
 
 if [ -z "${FAM_HGNN_BIN:-}" ]; then
@@ -81,14 +107,14 @@ else
   [ -z "$(git -C "$root" status --porcelain --untracked-files=no 2>/dev/null)" ] || trained_by="$trained_by-dirty"
 fi
 
-# A run's config: configs/paper.toml with the lines of one experiment changed,
+# A run's config: the recipe (configs/paper.toml) with the lines of one experiment changed,
 # and one gradient thread (--jobs runs trainings side by side, a core each;
 # every run of the study sums its gradient the same way).
 #   config NAME MODEL SEED [READOUT] [HEADS] [MIXED]
 config() {
   local name="$1" model="$2" seed="$3" readout="${4:-eq19}" heads="${5:-[64]}" mixed="${6:-[]}"
   local path="$runs/$name.toml"
-  cp "$root/configs/paper.toml" "$path"
+  cp "$recipe" "$path"
   set_key "$path" model kind "\"$model\""
   set_key "$path" model readout "\"$readout\""
   set_key "$path" model head_sizes "$heads"
@@ -96,9 +122,12 @@ config() {
   set_key "$path" run seed "$seed"
   set_key "$path" ppo threads 1
   if [ "$mixed" != "[]" ]; then set_key "$path" world mixed_obstacles "$mixed"; fi
+  # The MLP baseline reads one obstacle count: it trains at the config's own
+  # count where a recipe mixes them.
+  if [ "$model" = mlp ] && grep -q '^mixed_obstacles = ' "$path"; then set_key "$path" world mixed_obstacles "[]"; fi
   if [ "$quick" = 1 ]; then set_key "$path" ppo n_steps 1024; fi
-  printf '{"name": "%s", "model": "%s", "seed": %s, "readout": "%s", "head_sizes": %s, "mixed_obstacles": %s, "budget": %s, "episodes": %s, "quick": %s, "trained_by": "%s"}\n' \
-    "$name" "$model" "$seed" "$readout" "$heads" "$mixed" "$budget" "$episodes" "$quick" "$trained_by" > "$runs/$name.json"
+  printf '{"name": "%s", "model": "%s", "seed": %s, "readout": "%s", "head_sizes": %s, "mixed_obstacles": %s, "budget": %s, "episodes": %s, "quick": %s, "trained_by": "%s", "recipe": "%s"}\n' \
+    "$name" "$model" "$seed" "$readout" "$heads" "$mixed" "$budget" "$episodes" "$quick" "$trained_by" "${recipe_name:-paper}" > "$runs/$name.json"
   echo "$name"
 }
 
@@ -185,5 +214,15 @@ if ! grep -q "\"episodes\": $episodes," "$exp/apf.json" 2>/dev/null; then
   mv "$exp/apf.json.tmp" "$exp/apf.json"
 fi
 
-"$bin/learner" results --dir "$exp" --out "$out/RESULTS.md" --plots "$out/results/plots"
+# RESULTS.md: the paper config's runs, and each other recipe's as a table of its own.
+recipes=()
+for d in "$out"/results/experiments-*/; do
+  [ -d "$d" ] && recipes+=(--recipe-dir "${d%/}")
+done
+if ! compgen -G "$out/results/experiments/*/info.json" > /dev/null; then
+  say "no run of configs/paper.toml in $out/results/experiments, which RESULTS.md is built on: not written" \
+    "(the runs of $(basename "$recipe") are in $exp)"
+  exit 0
+fi
+"$bin/learner" results --dir "$out/results/experiments" "${recipes[@]}" --out "$out/RESULTS.md" --plots "$out/results/plots"
 say "wrote $out/RESULTS.md"

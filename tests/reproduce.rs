@@ -51,6 +51,44 @@ fn reproduce_quick_writes_a_complete_results_file_into_its_folder_only() {
         committed,
         "the committed RESULTS.md was left alone"
     );
+    // Another recipe's runs go into a folder of their own and come into the
+    // report as a section after the paper config's.
+    let paper_section = md[..md.find("## Runs").unwrap()].to_string();
+    let status = std::process::Command::new("bash")
+        .arg(root().join("scripts/reproduce.sh"))
+        .args([
+            "--quick",
+            "--config",
+            "configs/reliable.toml",
+            "--models",
+            "fam-hgnn,mlp",
+        ])
+        .args(["--out", dir.to_str().unwrap()])
+        .current_dir(root())
+        .env("FAM_HGNN_BIN", bin_dir())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let recipe_run = dir.join("results/experiments-reliable/mlp-s0");
+    assert!(recipe_run.join("final.safetensors").exists());
+    let info = std::fs::read_to_string(recipe_run.join("info.json")).unwrap();
+    assert!(info.contains("\"recipe\": \"reliable\""), "{info}");
+    let md = std::fs::read_to_string(dir.join("RESULTS.md")).unwrap();
+    let recipe = &md[md
+        .find("## Beyond the paper: the models under `configs/reliable.toml`")
+        .expect("no recipe section")..];
+    for needle in [
+        "| FAM-HGNN | 1 |",
+        "| MLP | 1 |",
+        "### The ranking at 7 obstacles, deterministic",
+        "Not trained and evaluated under it yet: HGNN, RGCN, FAM-RGCN, GCN, FAM-GCN, GAT.",
+    ] {
+        assert!(recipe.contains(needle), "no `{needle}` in:\n{recipe}");
+    }
+    assert!(
+        md.starts_with(&paper_section),
+        "the paper config's part is unchanged"
+    );
     // A rerun resumes: a run finished at this budget is not started again,
     // and the report is rewritten.
     let report = dir.join("RESULTS.md");

@@ -216,6 +216,10 @@ enum Command {
         /// The folder of experiments (one sub-folder each, and apf.json).
         #[arg(long)]
         dir: PathBuf,
+        /// A folder of the same experiments under another recipe
+        /// (`reproduce.sh --config`), reported as a section of its own.
+        #[arg(long = "recipe-dir")]
+        recipe_dirs: Vec<PathBuf>,
         /// The markdown file to write.
         #[arg(long, default_value = "RESULTS.md")]
         out: PathBuf,
@@ -559,8 +563,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             stream,
         } => bench_zenoh_peer(&connect, &link, &run, messages, stream),
         Command::Certs { action } => certs(action),
-        Command::Results { dir, out, plots } => {
-            learner::report::results::write_results(&dir, &out, &plots)?;
+        Command::Results {
+            dir,
+            recipe_dirs,
+            out,
+            plots,
+        } => {
+            let recipes: Vec<&std::path::Path> = recipe_dirs.iter().map(PathBuf::as_path).collect();
+            learner::report::results::write_results(&dir, &recipes, &out, &plots)?;
             actor::say!("wrote {}", out.display());
             Ok(())
         }

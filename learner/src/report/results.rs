@@ -48,6 +48,10 @@ struct Info {
     /// absent in runs from before it did).
     #[serde(default)]
     trained_by: Option<String>,
+    /// The config the run started from, `paper` for `configs/paper.toml`
+    /// (absent in runs from before `reproduce.sh --config`).
+    #[serde(default)]
+    recipe: Option<String>,
 }
 
 /// One row of an evaluation: what the report reads of it.
@@ -326,8 +330,18 @@ fn recheck_verdict(row: &Evaluated, re: &Evaluated) -> Option<(bool, bool)> {
     ))
 }
 
-/// Writes `out` and its plots (into `plots`) from the experiments in `dir`.
-pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()> {
+/// The experiments of one folder.
+struct Loaded {
+    /// Trained and evaluated, sorted by name.
+    experiments: Vec<Experiment>,
+    /// Trained, not evaluated yet.
+    unfinished: Vec<String>,
+    /// Stopped part-way: the name and the iteration its saved state reached.
+    in_progress: Vec<(String, f64)>,
+}
+
+/// Reads every experiment of `dir` (see the module's doc).
+fn load_experiments(dir: &Path) -> anyhow::Result<Loaded> {
     let mut experiments = Vec::new();
     let mut unfinished = Vec::new();
     // Runs stopped part-way, with the state reproduce.sh resumes them from.
@@ -385,8 +399,393 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
             recheck,
         });
     }
-    anyhow::ensure!(!experiments.is_empty(), "no experiment in {}", dir.display());
     experiments.sort_by(|a, b| a.info.name.cmp(&b.info.name));
+    unfinished.sort();
+    in_progress.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(Loaded {
+        experiments,
+        unfinished,
+        in_progress,
+    })
+}
+
+/// The paper's models, in the order of its Table 6 (`model.kind`).
+const MODELS: [&str; 8] = [
+    "fam-hgnn", "hgnn", "rgcn", "fam-rgcn", "gcn", "fam-gcn", "gat", "mlp",
+];
+
+/// The experiments by [`Experiment::group`].
+fn by_group(experiments: &[Experiment]) -> BTreeMap<String, Vec<&Experiment>> {
+    let mut groups: BTreeMap<String, Vec<&Experiment>> = BTreeMap::new();
+    for e in experiments {
+        groups.entry(e.group()).or_default().push(e);
+    }
+    groups
+}
+
+/// The obstacle counts any experiment was evaluated at, ascending.
+fn counts_evaluated(experiments: &[Experiment]) -> Vec<u64> {
+    let mut c: Vec<u64> = experiments
+        .iter()
+        .flat_map(|e| e.deterministic.keys().copied())
+        .collect();
+    c.sort_unstable();
+    c.dedup();
+    c
+}
+
+/// Every run's evaluation at `n` obstacles.
+fn evaluations_of(runs: &[&Experiment], n: u64, mode: Mode) -> Vec<Evaluated> {
+    runs.iter()
+        .filter_map(|e| match mode {
+            Mode::Deterministic => Some(&e.deterministic),
+            Mode::Sampled => e.sampled.as_ref(),
+        })
+        .filter_map(|t| t.get(&n).copied())
+        .collect()
+}
+
+/// The runs' success rate at `n` obstacles over their seeds.
+fn success_of(runs: &[&Experiment], n: u64, mode: Mode) -> Option<OverSeeds> {
+    OverSeeds::of(
+        &evaluations_of(runs, n, mode)
+            .iter()
+            .map(|e| e.success)
+            .collect::<Vec<_>>(),
+    )
+}
+
+/// Runs `a` against runs `b`, over those of `counts` both were evaluated at.
+fn compare_runs(a: &[&Experiment], b: &[&Experiment], counts: &[u64], mode: Mode) -> Option<Comparison> {
+    let shared: Vec<u64> = counts
+        .iter()
+        .copied()
+        .filter(|&n| !evaluations_of(a, n, mode).is_empty() && !evaluations_of(b, n, mode).is_empty())
+        .collect();
+    let scores = |runs: &[&Experiment]| -> Vec<Vec<f64>> {
+        shared
+            .iter()
+            .map(|&n| evaluations_of(runs, n, mode).iter().map(|e| e.success).collect())
+            .collect()
+    };
+    let (improvement, improvement_ci) = probability_of_improvement_ci(&scores(a), &scores(b));
+    Some(Comparison {
+        a: success_of(a, 7, mode)?,
+        b: success_of(b, 7, mode)?,
+        improvement,
+        improvement_ci,
+        counts: shared.len(),
+    })
+}
+
+/// `a` against `b` in words, from their verdict.
+fn phrase(v: Verdict, a: &str, b: &str) -> String {
+    match v {
+        Verdict::Ahead => format!("{a} is ahead of {b} (the intervals separate)"),
+        Verdict::LikelyAhead => format!("{a} is likely ahead of {b} (by the probability of improvement)"),
+        Verdict::Unresolved => format!("these seeds cannot tell {a} and {b} apart"),
+        Verdict::LikelyBehind => {
+            format!("**{a} is likely behind {b}** (by the probability of improvement)")
+        }
+        Verdict::Behind => format!("**{a} is behind {b}** (the intervals separate)"),
+        Verdict::TooFewSeeds => format!("fewer than two seeds of {a} or {b}: no claim either way"),
+    }
+}
+
+/// The size-transfer tables (the paper's Table 6), one per mode: each
+/// model's success over its seeds at every count, APF beneath, the best
+/// mean of each column in bold.
+fn write_size_transfer(
+    md: &mut String,
+    groups: &BTreeMap<String, Vec<&Experiment>>,
+    models: &[&str],
+    counts: &[u64],
+    modes: &[Mode],
+    apf: Option<&Transfer>,
+) -> anyhow::Result<()> {
+    let runs_of = |g: &str| -> &[&Experiment] { groups.get(g).map_or(&[], Vec::as_slice) };
+    for &mode in modes {
+        writeln!(md, "### {}\n", mode.describe())?;
+        write!(md, "| model | seeds |")?;
+        for n in counts {
+            write!(md, " {n} obstacles |")?;
+        }
+        writeln!(md)?;
+        writeln!(md, "|---|---:|{}", "---:|".repeat(counts.len()))?;
+        let apf_at = |n: u64| apf.and_then(|a| a.get(&n)).map(|e| e.success);
+        let best: BTreeMap<u64, f64> = counts
+            .iter()
+            .map(|&n| {
+                let b = models
+                    .iter()
+                    .filter_map(|m| success_of(runs_of(m), n, mode).map(|c| c.mean))
+                    .chain(apf_at(n))
+                    .fold(f64::MIN, f64::max);
+                (n, b)
+            })
+            .collect();
+        for m in models {
+            write!(md, "| {} | {} |", paper_name(m), runs_of(m).len())?;
+            for &n in counts {
+                let cell = success_of(runs_of(m), n, mode)
+                    .map_or("n/a".into(), |c| c.percent((c.mean - best[&n]).abs() < 1e-12));
+                write!(md, " {cell} |")?;
+            }
+            writeln!(md)?;
+        }
+        if apf.is_some() {
+            write!(md, "| APF (no learning) | - |")?;
+            for &n in counts {
+                let cell = apf_at(n).map_or("n/a".into(), |s| {
+                    let text = format!("{:.0}%", 100.0 * s);
+                    if (s - best[&n]).abs() < 1e-12 {
+                        format!("**{text}**")
+                    } else {
+                        text
+                    }
+                });
+                write!(md, " {cell} |")?;
+            }
+            writeln!(md)?;
+        }
+        writeln!(md)?;
+    }
+    Ok(())
+}
+
+/// A success rate with its Wilson 95% interval, where the evaluation has one.
+fn with_wilson(e: Option<&Evaluated>) -> String {
+    e.map_or("n/a".into(), |e| {
+        if e.success_ci[0].is_nan() {
+            format!("{:.1}%", 100.0 * e.success)
+        } else {
+            format!(
+                "{:.1}% [{:.1}, {:.1}]",
+                100.0 * e.success,
+                100.0 * e.success_ci[0],
+                100.0 * e.success_ci[1]
+            )
+        }
+    })
+}
+
+/// The section of another recipe's runs (`scripts/reproduce.sh --config`,
+/// in `dir`): its size-transfer tables, its ranking beside the paper
+/// config's (`paper`, by group), its claims and every seed.
+fn write_recipe(
+    md: &mut String,
+    dir: &Path,
+    paper: &BTreeMap<String, Vec<&Experiment>>,
+    plots: &Path,
+    rel: &dyn Fn(&Path) -> String,
+) -> anyhow::Result<()> {
+    let Loaded {
+        experiments,
+        unfinished,
+        in_progress,
+    } = load_experiments(dir)?;
+    let dir_name = dir
+        .file_name()
+        .map_or(String::new(), |n| n.to_string_lossy().into_owned());
+    let name = experiments
+        .iter()
+        .find_map(|e| e.info.recipe.clone())
+        .or_else(|| dir_name.strip_prefix("experiments-").map(str::to_string))
+        .unwrap_or(dir_name);
+    writeln!(
+        md,
+        "\n## Beyond the paper: the models under `configs/{name}.toml`\n"
+    )?;
+    if experiments.is_empty() {
+        writeln!(md, "No run of it is evaluated yet (`{}`).\n", rel(dir))?;
+    }
+    let groups = by_group(&experiments);
+    let models: Vec<&str> = MODELS
+        .iter()
+        .copied()
+        .filter(|m| groups.contains_key(*m))
+        .collect();
+    let counts = counts_evaluated(&experiments);
+    if let Some(first) = experiments.first() {
+        writeln!(
+            md,
+            "Every run trains `configs/{name}.toml` (its model swapped, its seed set) for {} iterations ({} \
+             transitions), and is evaluated as the paper config's runs are: its final checkpoint, {} episodes per \
+             obstacle count on the same scenes (evaluation seed 0), both modes. Where the recipe trains on mixed \
+             obstacle counts, the MLP, which reads one count, trains at 7. The question: does the paper's ranking \
+             survive another recipe? The runs: `{}`.\n",
+            first.info.budget,
+            crate::report::benchmarks::thousands(first.metrics.last("transitions")),
+            first.episodes.unwrap_or(first.info.episodes),
+            rel(dir)
+        )?;
+    }
+    let missing: Vec<String> = MODELS
+        .iter()
+        .filter(|m| !groups.contains_key(**m))
+        .map(|m| paper_name(m))
+        .collect();
+    if !missing.is_empty() {
+        writeln!(
+            md,
+            "Not trained and evaluated under it yet: {}.\n",
+            missing.join(", ")
+        )?;
+    }
+    if !in_progress.is_empty() {
+        let runs: Vec<String> = in_progress
+            .iter()
+            .map(|(name, reached)| format!("{name} at iteration {reached}"))
+            .collect();
+        writeln!(
+            md,
+            "Stopped part-way, left out: {}; `scripts/reproduce.sh --config configs/{name}.toml` resumes them.\n",
+            runs.join(", ")
+        )?;
+    }
+    if !unfinished.is_empty() {
+        writeln!(
+            md,
+            "Trained, not evaluated yet, left out: {}.\n",
+            unfinished.join(", ")
+        )?;
+    }
+    if experiments.is_empty() {
+        return Ok(());
+    }
+    let modes = [Mode::Deterministic, Mode::Sampled];
+    let apf = read_transfer(&dir.join("apf.json")).ok();
+    write_size_transfer(md, &groups, &models, &counts, &modes, apf.as_ref())?;
+
+    let png = plots.join(format!("training-{name}.png"));
+    let series: Vec<(String, Vec<&MetricsTable>)> = models
+        .iter()
+        .map(|m| (paper_name(m), groups[*m].iter().map(|e| &e.metrics).collect()))
+        .collect();
+    curves_png(
+        &png,
+        &format!("{name}: training curves (mean, min-max over seeds)"),
+        &series,
+    )?;
+    writeln!(md, "![training curves under {name}]({})\n", rel(&png))?;
+
+    // The ranking by mean deterministic success at 7 obstacles, beside the paper config's.
+    let ranked = |g: &BTreeMap<String, Vec<&Experiment>>| -> Vec<(String, OverSeeds)> {
+        let mut r: Vec<(String, OverSeeds)> = MODELS
+            .iter()
+            .filter_map(|m| {
+                let runs = g.get(*m)?;
+                Some((paper_name(m), success_of(runs, 7, Mode::Deterministic)?))
+            })
+            .collect();
+        r.sort_by(|a, b| b.1.mean.total_cmp(&a.1.mean));
+        r
+    };
+    let (theirs, ours) = (ranked(paper), ranked(&groups));
+    writeln!(md, "### The ranking at 7 obstacles, deterministic\n")?;
+    writeln!(
+        md,
+        "Each config's models by their mean success over seeds (bootstrap 95% interval, IQM). Neighbouring \
+         ranks whose intervals overlap are not told apart by these seeds.\n"
+    )?;
+    writeln!(md, "| rank | `configs/paper.toml` | `configs/{name}.toml` |")?;
+    writeln!(md, "|---:|---|---|")?;
+    for rank in 0..theirs.len().max(ours.len()) {
+        let cell = |r: &[(String, OverSeeds)]| {
+            r.get(rank)
+                .map_or("-".into(), |(m, c)| format!("{m}: {}", c.percent(false)))
+        };
+        writeln!(md, "| {} | {} | {} |", rank + 1, cell(&theirs), cell(&ours))?;
+    }
+    writeln!(md)?;
+
+    writeln!(md, "### The paper's claims under `configs/{name}.toml`\n")?;
+    let runs_of = |g: &str| -> &[&Experiment] { groups.get(g).map_or(&[], Vec::as_slice) };
+    for mode in modes {
+        writeln!(md, "{}:\n", mode.describe())?;
+        let against: Vec<(&str, Comparison)> = models
+            .iter()
+            .copied()
+            .filter(|m| *m != "fam-hgnn")
+            .filter_map(|m| Some((m, compare_runs(runs_of("fam-hgnn"), runs_of(m), &counts, mode)?)))
+            .collect();
+        if !against.is_empty() {
+            let verdicts: Vec<Verdict> = against.iter().map(|(_, c)| c.verdict()).collect();
+            writeln!(
+                md,
+                "- FAM-HGNN beats every other agent: {}.",
+                claim_status(&verdicts, "some model is ahead of FAM-HGNN")
+            )?;
+            for (m, c) in &against {
+                let other = paper_name(m);
+                writeln!(
+                    md,
+                    "  - {}: {}.",
+                    phrase(c.verdict(), "FAM-HGNN", &other),
+                    c.describe("FAM-HGNN", &other)
+                )?;
+            }
+        }
+        for (a, b) in [("fam-hgnn", "hgnn"), ("fam-rgcn", "rgcn"), ("fam-gcn", "gcn")] {
+            if let Some(c) = compare_runs(runs_of(a), runs_of(b), &counts, mode) {
+                let (na, nb) = (paper_name(a), paper_name(b));
+                writeln!(
+                    md,
+                    "- {}: {}.",
+                    phrase(c.verdict(), &na, &nb),
+                    c.describe(&na, &nb)
+                )?;
+            }
+        }
+        writeln!(md)?;
+    }
+
+    writeln!(md, "### Every seed at 7 obstacles under `configs/{name}.toml`\n")?;
+    writeln!(
+        md,
+        "| model | seed | deterministic | sampled | training success (last 100 episodes) | wall time | trained by |"
+    )?;
+    writeln!(md, "|---|---:|---:|---:|---:|---:|---|")?;
+    for m in &models {
+        for e in &groups[*m] {
+            let rows = e.rows_at_seven();
+            writeln!(
+                md,
+                "| {} | {} | {} | {} | {:.0}% | {:.0} s | {} |",
+                paper_name(m),
+                e.info.seed,
+                with_wilson(rows[0].1),
+                with_wilson(rows[1].1),
+                100.0 * e.metrics.last("success_rate"),
+                e.metrics.last("wall_s"),
+                e.info.trained_by.as_deref().unwrap_or("-")
+            )?;
+        }
+    }
+    writeln!(
+        md,
+        "\nThese {} runs trained for {:.1} hours together.",
+        experiments.len(),
+        experiments
+            .iter()
+            .map(|e| e.metrics.last("wall_s"))
+            .filter(|w| w.is_finite())
+            .sum::<f64>()
+            / 3600.0
+    )?;
+    Ok(())
+}
+
+/// Writes `out` and its plots (into `plots`) from the experiments in `dir`,
+/// and after them, for each of `recipes`, the same models trained with
+/// another config, as a table of their own.
+pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) -> anyhow::Result<()> {
+    let Loaded {
+        experiments,
+        unfinished,
+        in_progress,
+    } = load_experiments(dir)?;
+    anyhow::ensure!(!experiments.is_empty(), "no experiment in {}", dir.display());
     let apf = read_transfer(&dir.join("apf.json")).ok();
     std::fs::create_dir_all(plots)?;
     actor::tools::font::register_plot_font()?;
@@ -395,14 +794,8 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         p.strip_prefix(base).unwrap_or(p).display().to_string()
     };
 
-    let mut groups: BTreeMap<String, Vec<&Experiment>> = BTreeMap::new();
-    for e in &experiments {
-        groups.entry(e.group()).or_default().push(e);
-    }
-    let order = [
-        "fam-hgnn", "hgnn", "rgcn", "fam-rgcn", "gcn", "fam-gcn", "gat", "mlp",
-    ];
-    let models: Vec<&str> = order
+    let groups = by_group(&experiments);
+    let models: Vec<&str> = MODELS
         .iter()
         .copied()
         .filter(|m| groups.contains_key(*m))
@@ -458,34 +851,8 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
     )?;
 
     // Table 6.
-    let counts: Vec<u64> = {
-        let mut c: Vec<u64> = experiments
-            .iter()
-            .flat_map(|e| e.deterministic.keys().copied())
-            .collect();
-        c.sort_unstable();
-        c.dedup();
-        c
-    };
-    // Every run's evaluation at `n` obstacles.
-    let evaluations_of = |runs: &[&Experiment], n: u64, mode: Mode| -> Vec<Evaluated> {
-        runs.iter()
-            .filter_map(|e| match mode {
-                Mode::Deterministic => Some(&e.deterministic),
-                Mode::Sampled => e.sampled.as_ref(),
-            })
-            .filter_map(|t| t.get(&n).copied())
-            .collect()
-    };
+    let counts = counts_evaluated(&experiments);
     let runs_of = |g: &str| -> &[&Experiment] { groups.get(g).map_or(&[], Vec::as_slice) };
-    let success_of = |runs: &[&Experiment], n: u64, mode: Mode| -> Option<OverSeeds> {
-        OverSeeds::of(
-            &evaluations_of(runs, n, mode)
-                .iter()
-                .map(|e| e.success)
-                .collect::<Vec<_>>(),
-        )
-    };
     let success = |g: &str, n: u64, mode: Mode| success_of(runs_of(g), n, mode);
     let mean_return = |g: &str, n: u64| -> Option<f64> {
         let r: Vec<f64> = evaluations_of(runs_of(g), n, Mode::Deterministic)
@@ -494,29 +861,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
             .collect();
         (!r.is_empty()).then(|| mean(&r))
     };
-    // Runs `a` against runs `b`, over the counts both were evaluated at.
-    let compare_runs = |a: &[&Experiment], b: &[&Experiment], mode: Mode| -> Option<Comparison> {
-        let shared: Vec<u64> = counts
-            .iter()
-            .copied()
-            .filter(|&n| !evaluations_of(a, n, mode).is_empty() && !evaluations_of(b, n, mode).is_empty())
-            .collect();
-        let scores = |runs: &[&Experiment]| -> Vec<Vec<f64>> {
-            shared
-                .iter()
-                .map(|&n| evaluations_of(runs, n, mode).iter().map(|e| e.success).collect())
-                .collect()
-        };
-        let (improvement, improvement_ci) = probability_of_improvement_ci(&scores(a), &scores(b));
-        Some(Comparison {
-            a: success_of(a, 7, mode)?,
-            b: success_of(b, 7, mode)?,
-            improvement,
-            improvement_ci,
-            counts: shared.len(),
-        })
-    };
-    let compare = |a: &str, b: &str, mode: Mode| compare_runs(runs_of(a), runs_of(b), mode);
+    let compare = |a: &str, b: &str, mode: Mode| compare_runs(runs_of(a), runs_of(b), &counts, mode);
     let has_sampled = experiments.iter().any(|e| e.sampled.is_some());
     let modes: Vec<Mode> = if has_sampled {
         vec![Mode::Deterministic, Mode::Sampled]
@@ -531,7 +876,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
          the middle half of the seeds). The MLP takes 7 obstacles only. Bold: the best mean per column. Every \
          seed is listed below the tables.\n"
     )?;
-    let missing: Vec<String> = order
+    let missing: Vec<String> = MODELS
         .iter()
         .filter(|m| !groups.contains_key(**m))
         .map(|m| paper_name(m))
@@ -543,52 +888,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
             missing.join(", ")
         )?;
     }
-    for &mode in &modes {
-        writeln!(md, "### {}\n", mode.describe())?;
-        write!(md, "| model | seeds |")?;
-        for n in &counts {
-            write!(md, " {n} obstacles |")?;
-        }
-        writeln!(md)?;
-        writeln!(md, "|---|---:|{}", "---:|".repeat(counts.len()))?;
-        let apf_at = |n: u64| apf.as_ref().and_then(|a| a.get(&n)).map(|e| e.success);
-        let best: BTreeMap<u64, f64> = counts
-            .iter()
-            .map(|&n| {
-                let b = models
-                    .iter()
-                    .filter_map(|m| success(m, n, mode).map(|c| c.mean))
-                    .chain(apf_at(n))
-                    .fold(f64::MIN, f64::max);
-                (n, b)
-            })
-            .collect();
-        for m in &models {
-            write!(md, "| {} | {} |", paper_name(m), seeds_of(m))?;
-            for &n in &counts {
-                let cell = success(m, n, mode)
-                    .map_or("n/a".into(), |c| c.percent((c.mean - best[&n]).abs() < 1e-12));
-                write!(md, " {cell} |")?;
-            }
-            writeln!(md)?;
-        }
-        if apf.is_some() {
-            write!(md, "| APF (no learning) | - |")?;
-            for &n in &counts {
-                let cell = apf_at(n).map_or("n/a".into(), |s| {
-                    let text = format!("{:.0}%", 100.0 * s);
-                    if (s - best[&n]).abs() < 1e-12 {
-                        format!("**{text}**")
-                    } else {
-                        text
-                    }
-                });
-                write!(md, " {cell} |")?;
-            }
-            writeln!(md)?;
-        }
-        writeln!(md)?;
-    }
+    write_size_transfer(&mut md, &groups, &models, &counts, &modes, apf.as_ref())?;
     writeln!(
         md,
         "Mean episodic return of the deterministic policy (mean over seeds), the paper's second figure of Table 6:\n"
@@ -647,20 +947,6 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         writeln!(md, "|---|---:|---:|---:|---:|---:|---|")?;
     }
     let mut tally = RecheckTally::default();
-    let with_wilson = |e: Option<&Evaluated>| {
-        e.map_or("n/a".into(), |e| {
-            if e.success_ci[0].is_nan() {
-                format!("{:.1}%", 100.0 * e.success)
-            } else {
-                format!(
-                    "{:.1}% [{:.1}, {:.1}]",
-                    100.0 * e.success,
-                    100.0 * e.success_ci[0],
-                    100.0 * e.success_ci[1]
-                )
-            }
-        })
-    };
     for m in &models {
         for e in &groups[*m] {
             let rows = e.rows_at_seven();
@@ -984,18 +1270,6 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
          of the other, averaged over the obstacle counts both were evaluated at; Agarwal et al. 2021) has a 95% \
          interval above one half. Otherwise these seeds cannot tell the two apart, and the report says so.\n"
     )?;
-    let phrase = |v: Verdict, a: &str, b: &str| -> String {
-        match v {
-            Verdict::Ahead => format!("{a} is ahead of {b} (the intervals separate)"),
-            Verdict::LikelyAhead => format!("{a} is likely ahead of {b} (by the probability of improvement)"),
-            Verdict::Unresolved => format!("these seeds cannot tell {a} and {b} apart"),
-            Verdict::LikelyBehind => {
-                format!("**{a} is likely behind {b}** (by the probability of improvement)")
-            }
-            Verdict::Behind => format!("**{a} is behind {b}** (the intervals separate)"),
-            Verdict::TooFewSeeds => format!("fewer than two seeds of {a} or {b}: no claim either way"),
-        }
-    };
     for &mode in &modes {
         writeln!(md, "### {}\n", mode.describe())?;
         // The paper: FAM-HGNN ahead of every other agent.
@@ -1085,7 +1359,7 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
             };
             let against: Vec<(&String, Comparison)> = variants
                 .iter()
-                .filter_map(|v| Some((*v, compare_runs(base, runs_of(v), mode)?)))
+                .filter_map(|v| Some((*v, compare_runs(base, runs_of(v), &counts, mode)?)))
                 .collect();
             // The head-size claim is about the heads wider than [64] only.
             let wider = |v: &str| {
@@ -1133,7 +1407,6 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         )?;
     }
     if !unfinished.is_empty() {
-        unfinished.sort();
         writeln!(
             md,
             "- Not evaluated yet, left out above: {}.",
@@ -1141,7 +1414,6 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
         )?;
     }
     if !in_progress.is_empty() {
-        in_progress.sort_by(|a, b| a.0.cmp(&b.0));
         let runs: Vec<String> = in_progress
             .iter()
             .map(|(name, reached)| format!("{name} at iteration {reached} of {budget}"))
@@ -1152,6 +1424,9 @@ pub fn write_results(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result<()>
              `unfinished/` folder.",
             runs.join(", ")
         )?;
+    }
+    for recipe in recipes {
+        write_recipe(&mut md, recipe, &groups, plots, &rel)?;
     }
     writeln!(md, "\n## Runs\n")?;
     writeln!(
@@ -1327,7 +1602,7 @@ mod tests {
 
     fn report(dir: &Path) -> String {
         let out = dir.join("RESULTS.md");
-        write_results(dir, &out, &dir.join("plots")).unwrap();
+        write_results(dir, &[], &out, &dir.join("plots")).unwrap();
         std::fs::read_to_string(out).unwrap()
     }
 
@@ -1352,6 +1627,66 @@ mod tests {
         ]});
         std::fs::write(dir.join("apf.json"), apf.to_string()).unwrap();
         dir
+    }
+
+    #[test]
+    fn another_recipes_runs_are_ranked_beside_the_papers_config() {
+        let dir = study("recipe");
+        let recipe = dir.join("recipe").join("experiments-reliable");
+        // Under the recipe RGCN is ahead of FAM-HGNN, intervals apart, and
+        // HGNN is still training.
+        for (seed, s) in [0.95, 0.96, 0.94].into_iter().enumerate() {
+            experiment(&recipe, "fam-hgnn", seed as u64, &[3, 7], &[s, s]);
+        }
+        for (seed, s) in [0.99, 0.995, 0.985].into_iter().enumerate() {
+            experiment(&recipe, "rgcn", seed as u64, &[3, 7], &[s, s]);
+        }
+        let saved = recipe.join("hgnn-s0").join("unfinished");
+        std::fs::create_dir_all(&saved).unwrap();
+        std::fs::write(
+            saved.join("metrics.csv"),
+            "iteration,success_rate\n1,0.1\n2,0.2\n",
+        )
+        .unwrap();
+        let out = dir.join("RESULTS.md");
+        write_results(&dir, &[&recipe], &out, &dir.join("plots")).unwrap();
+        let md = std::fs::read_to_string(out).unwrap();
+        let section = &md[md
+            .find("## Beyond the paper: the models under `configs/reliable.toml`")
+            .expect("no recipe section")..];
+        assert!(
+            section.contains("| 1 | MLP: 99% | RGCN: 99% [98, 100], IQM 99% |"),
+            "{section}"
+        );
+        assert!(
+            section.contains("| 2 | FAM-HGNN: 91% [89, 93], IQM 91% | FAM-HGNN: 95% [94, 96], IQM 95% |"),
+            "{section}"
+        );
+        assert!(
+            section.contains("FAM-HGNN beats every other agent: **does not hold here**"),
+            "{section}"
+        );
+        assert!(
+            section.contains("**FAM-HGNN is behind RGCN** (the intervals separate)"),
+            "{section}"
+        );
+        assert!(
+            section.contains("Stopped part-way, left out: hgnn-s0 at iteration 2"),
+            "{section}"
+        );
+        assert!(
+            section.contains("Not trained and evaluated under it yet: HGNN, FAM-RGCN"),
+            "{section}"
+        );
+        assert!(
+            section.contains("| RGCN | 1 | 99.5% [95.5, 103.5] | 99.5% [95.5, 103.5] |"),
+            "{section}"
+        );
+        assert!(dir.join("plots").join("training-reliable.png").exists());
+        // The paper config's own claims stay above it, untouched.
+        let before = &md[..md.find("## Beyond the paper: the models under").unwrap()];
+        assert!(before.contains("| RGCN | 5 |"), "{before}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
