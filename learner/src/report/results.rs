@@ -414,6 +414,9 @@ const MODELS: [&str; 8] = [
     "fam-hgnn", "hgnn", "rgcn", "fam-rgcn", "gcn", "fam-gcn", "gat", "mlp",
 ];
 
+/// The paper's FAM ablation (Fig. 10): each backbone with FAM and without.
+const FAM_PAIRS: [(&str, &str); 3] = [("fam-hgnn", "hgnn"), ("fam-rgcn", "rgcn"), ("fam-gcn", "gcn")];
+
 /// The experiments by [`Experiment::group`].
 fn by_group(experiments: &[Experiment]) -> BTreeMap<String, Vec<&Experiment>> {
     let mut groups: BTreeMap<String, Vec<&Experiment>> = BTreeMap::new();
@@ -553,6 +556,113 @@ fn write_size_transfer(
     Ok(())
 }
 
+/// The paper's first claim, FAM-HGNN ahead of every other model in
+/// `groups`, tested model by model.
+fn write_fam_hgnn_claim(
+    md: &mut String,
+    groups: &BTreeMap<String, Vec<&Experiment>>,
+    models: &[&str],
+    counts: &[u64],
+    mode: Mode,
+) -> anyhow::Result<()> {
+    let runs_of = |g: &str| -> &[&Experiment] { groups.get(g).map_or(&[], Vec::as_slice) };
+    let against: Vec<(&str, Comparison)> = models
+        .iter()
+        .copied()
+        .filter(|m| *m != "fam-hgnn")
+        .filter_map(|m| Some((m, compare_runs(runs_of("fam-hgnn"), runs_of(m), counts, mode)?)))
+        .collect();
+    if against.is_empty() {
+        return Ok(());
+    }
+    let verdicts: Vec<Verdict> = against.iter().map(|(_, c)| c.verdict()).collect();
+    let summary = claim_status(&verdicts, "some model is ahead of FAM-HGNN");
+    writeln!(
+        md,
+        "- The paper's claim that FAM-HGNN beats every GNN- and MLP-based agent {summary}."
+    )?;
+    for (m, c) in &against {
+        let name = paper_name(m);
+        writeln!(
+            md,
+            "  - {}: {}.",
+            phrase(c.verdict(), "FAM-HGNN", &name),
+            c.describe("FAM-HGNN", &name)
+        )?;
+    }
+    Ok(())
+}
+
+/// The paper's ablation claim, FAM helping each backbone, for the pairs
+/// with runs in `groups`.
+fn write_fam_claims(
+    md: &mut String,
+    groups: &BTreeMap<String, Vec<&Experiment>>,
+    counts: &[u64],
+    mode: Mode,
+) -> anyhow::Result<()> {
+    let runs_of = |g: &str| -> &[&Experiment] { groups.get(g).map_or(&[], Vec::as_slice) };
+    for (a, b) in FAM_PAIRS {
+        if let Some(c) = compare_runs(runs_of(a), runs_of(b), counts, mode) {
+            let (na, nb) = (paper_name(a), paper_name(b));
+            let verdict = match c.verdict() {
+                Verdict::Ahead | Verdict::LikelyAhead => "FAM helps here, as the paper finds",
+                Verdict::Behind | Verdict::LikelyBehind => "**FAM hurts here, unlike the paper**",
+                Verdict::Unresolved => "**FAM's help is not seen here**: the seeds cannot tell them apart",
+                Verdict::TooFewSeeds => "too few seeds to say whether FAM helps",
+            };
+            writeln!(md, "- {na} against {nb}: {verdict}; {}.", c.describe(&na, &nb))?;
+        }
+    }
+    Ok(())
+}
+
+/// A row of the per-seed table: model, seed, the 7-obstacle rates in both
+/// modes (`again`: the recheck cells, if any), training success, wall
+/// time, the commit that trained it.
+fn seed_row(model: &str, e: &Experiment, again: &str) -> String {
+    let rows = e.rows_at_seven();
+    format!(
+        "| {} | {} | {} | {} |{again} {:.0}% | {:.0} s | {} |",
+        paper_name(model),
+        e.info.seed,
+        with_wilson(rows[0].1),
+        with_wilson(rows[1].1),
+        100.0 * e.metrics.last("success_rate"),
+        e.metrics.last("wall_s"),
+        e.info.trained_by.as_deref().unwrap_or("-")
+    )
+}
+
+/// The runs' training wall time summed, in hours.
+fn training_hours(experiments: &[Experiment]) -> f64 {
+    experiments
+        .iter()
+        .map(|e| e.metrics.last("wall_s"))
+        .filter(|w| w.is_finite())
+        .sum::<f64>()
+        / 3600.0
+}
+
+/// The paper's names of the models with no evaluated run in `groups`.
+fn missing_models(groups: &BTreeMap<String, Vec<&Experiment>>) -> Vec<String> {
+    MODELS
+        .iter()
+        .filter(|m| !groups.contains_key(**m))
+        .map(|m| paper_name(m))
+        .collect()
+}
+
+/// `fam-hgnn-s1 at iteration 120[ of 300], ...`: the runs stopped part-way.
+fn part_way(in_progress: &[(String, f64)], budget: Option<usize>) -> String {
+    let of = budget.map_or(String::new(), |b| format!(" of {b}"));
+    let runs: Vec<String> = in_progress
+        .iter()
+        .map(|(name, reached)| format!("{name} at iteration {reached}{of}"))
+        .collect();
+    runs.join(", ")
+}
+
 /// A success rate with its Wilson 95% interval, where the evaluation has one.
 fn with_wilson(e: Option<&Evaluated>) -> String {
     e.map_or("n/a".into(), |e| {
@@ -620,11 +730,7 @@ fn write_recipe(
             rel(dir)
         )?;
     }
-    let missing: Vec<String> = MODELS
-        .iter()
-        .filter(|m| !groups.contains_key(**m))
-        .map(|m| paper_name(m))
-        .collect();
+    let missing = missing_models(&groups);
     if !missing.is_empty() {
         writeln!(
             md,
@@ -633,14 +739,10 @@ fn write_recipe(
         )?;
     }
     if !in_progress.is_empty() {
-        let runs: Vec<String> = in_progress
-            .iter()
-            .map(|(name, reached)| format!("{name} at iteration {reached}"))
-            .collect();
         writeln!(
             md,
             "Stopped part-way, left out: {}; `scripts/reproduce.sh --config configs/{name}.toml` resumes them.\n",
-            runs.join(", ")
+            part_way(&in_progress, None)
         )?;
     }
     if !unfinished.is_empty() {
@@ -700,43 +802,10 @@ fn write_recipe(
     writeln!(md)?;
 
     writeln!(md, "### The paper's claims under `configs/{name}.toml`\n")?;
-    let runs_of = |g: &str| -> &[&Experiment] { groups.get(g).map_or(&[], Vec::as_slice) };
     for mode in modes {
         writeln!(md, "{}:\n", mode.describe())?;
-        let against: Vec<(&str, Comparison)> = models
-            .iter()
-            .copied()
-            .filter(|m| *m != "fam-hgnn")
-            .filter_map(|m| Some((m, compare_runs(runs_of("fam-hgnn"), runs_of(m), &counts, mode)?)))
-            .collect();
-        if !against.is_empty() {
-            let verdicts: Vec<Verdict> = against.iter().map(|(_, c)| c.verdict()).collect();
-            writeln!(
-                md,
-                "- FAM-HGNN beats every other agent: {}.",
-                claim_status(&verdicts, "some model is ahead of FAM-HGNN")
-            )?;
-            for (m, c) in &against {
-                let other = paper_name(m);
-                writeln!(
-                    md,
-                    "  - {}: {}.",
-                    phrase(c.verdict(), "FAM-HGNN", &other),
-                    c.describe("FAM-HGNN", &other)
-                )?;
-            }
-        }
-        for (a, b) in [("fam-hgnn", "hgnn"), ("fam-rgcn", "rgcn"), ("fam-gcn", "gcn")] {
-            if let Some(c) = compare_runs(runs_of(a), runs_of(b), &counts, mode) {
-                let (na, nb) = (paper_name(a), paper_name(b));
-                writeln!(
-                    md,
-                    "- {}: {}.",
-                    phrase(c.verdict(), &na, &nb),
-                    c.describe(&na, &nb)
-                )?;
-            }
-        }
+        write_fam_hgnn_claim(md, &groups, &models, &counts, mode)?;
+        write_fam_claims(md, &groups, &counts, mode)?;
         writeln!(md)?;
     }
 
@@ -748,30 +817,14 @@ fn write_recipe(
     writeln!(md, "|---|---:|---:|---:|---:|---:|---|")?;
     for m in &models {
         for e in &groups[*m] {
-            let rows = e.rows_at_seven();
-            writeln!(
-                md,
-                "| {} | {} | {} | {} | {:.0}% | {:.0} s | {} |",
-                paper_name(m),
-                e.info.seed,
-                with_wilson(rows[0].1),
-                with_wilson(rows[1].1),
-                100.0 * e.metrics.last("success_rate"),
-                e.metrics.last("wall_s"),
-                e.info.trained_by.as_deref().unwrap_or("-")
-            )?;
+            writeln!(md, "{}", seed_row(m, e, ""))?;
         }
     }
     writeln!(
         md,
         "\nThese {} runs trained for {:.1} hours together.",
         experiments.len(),
-        experiments
-            .iter()
-            .map(|e| e.metrics.last("wall_s"))
-            .filter(|w| w.is_finite())
-            .sum::<f64>()
-            / 3600.0
+        training_hours(&experiments)
     )?;
     Ok(())
 }
@@ -861,7 +914,6 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
             .collect();
         (!r.is_empty()).then(|| mean(&r))
     };
-    let compare = |a: &str, b: &str, mode: Mode| compare_runs(runs_of(a), runs_of(b), &counts, mode);
     let has_sampled = experiments.iter().any(|e| e.sampled.is_some());
     let modes: Vec<Mode> = if has_sampled {
         vec![Mode::Deterministic, Mode::Sampled]
@@ -876,11 +928,7 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
          the middle half of the seeds). The MLP takes 7 obstacles only. Bold: the best mean per column. Every \
          seed is listed below the tables.\n"
     )?;
-    let missing: Vec<String> = MODELS
-        .iter()
-        .filter(|m| !groups.contains_key(**m))
-        .map(|m| paper_name(m))
-        .collect();
+    let missing = missing_models(&groups);
     if !missing.is_empty() {
         writeln!(
             md,
@@ -966,17 +1014,7 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
                     .collect();
                 again = format!(" {} |", cells.join(" / "));
             }
-            writeln!(
-                md,
-                "| {} | {} | {} | {} |{again} {:.0}% | {:.0} s | {} |",
-                paper_name(m),
-                e.info.seed,
-                with_wilson(rows[0].1),
-                with_wilson(rows[1].1),
-                100.0 * e.metrics.last("success_rate"),
-                e.metrics.last("wall_s"),
-                e.info.trained_by.as_deref().unwrap_or("-")
-            )?;
+            writeln!(md, "{}", seed_row(m, e, &again))?;
         }
     }
     writeln!(md)?;
@@ -1094,7 +1132,7 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
     let at7 = |g: &str, mode: Mode| success(g, 7, mode).map_or("n/a".into(), |c| c.percent(false));
 
     // Fig. 10: the FAM ablation.
-    let pairs: Vec<(&str, &str)> = [("fam-hgnn", "hgnn"), ("fam-rgcn", "rgcn"), ("fam-gcn", "gcn")]
+    let pairs: Vec<(&str, &str)> = FAM_PAIRS
         .into_iter()
         .filter(|(a, b)| groups.contains_key(*a) && groups.contains_key(*b))
         .collect();
@@ -1273,29 +1311,7 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
     for &mode in &modes {
         writeln!(md, "### {}\n", mode.describe())?;
         // The paper: FAM-HGNN ahead of every other agent.
-        let against: Vec<(&str, Comparison)> = models
-            .iter()
-            .copied()
-            .filter(|m| *m != "fam-hgnn")
-            .filter_map(|m| Some((m, compare("fam-hgnn", m, mode)?)))
-            .collect();
-        if !against.is_empty() {
-            let verdicts: Vec<Verdict> = against.iter().map(|(_, c)| c.verdict()).collect();
-            let summary = claim_status(&verdicts, "some model is ahead of FAM-HGNN");
-            writeln!(
-                md,
-                "- The paper's claim that FAM-HGNN beats every GNN- and MLP-based agent {summary}."
-            )?;
-            for (m, c) in &against {
-                let name = paper_name(m);
-                writeln!(
-                    md,
-                    "  - {}: {}.",
-                    phrase(c.verdict(), "FAM-HGNN", &name),
-                    c.describe("FAM-HGNN", &name)
-                )?;
-            }
-        }
+        write_fam_hgnn_claim(&mut md, &groups, &models, &counts, mode)?;
         // The paper: FAM-HGNN ahead of APF too. APF has no seeds: its one
         // evaluation's Wilson interval stands against the interval over seeds.
         if let (Some(fam), Some(apf7)) = (success("fam-hgnn", 7, mode), apf.as_ref().and_then(|a| a.get(&7)))
@@ -1322,20 +1338,7 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
             )?;
         }
         // The paper: FAM helps every backbone.
-        for (a, b) in &pairs {
-            if let Some(c) = compare(a, b, mode) {
-                let (na, nb) = (paper_name(a), paper_name(b));
-                let verdict = match c.verdict() {
-                    Verdict::Ahead | Verdict::LikelyAhead => "FAM helps here, as the paper finds",
-                    Verdict::Behind | Verdict::LikelyBehind => "**FAM hurts here, unlike the paper**",
-                    Verdict::Unresolved => {
-                        "**FAM's help is not seen here**: the seeds cannot tell them apart"
-                    }
-                    Verdict::TooFewSeeds => "too few seeds to say whether FAM helps",
-                };
-                writeln!(md, "- {na} against {nb}: {verdict}; {}.", c.describe(&na, &nb))?;
-            }
-        }
+        write_fam_claims(&mut md, &groups, &counts, mode)?;
         // The sensitivity studies: each variant against the base FAM-HGNN
         // runs of the same seeds.
         for (prefix, base, variants) in &studies {
@@ -1414,15 +1417,11 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
         )?;
     }
     if !in_progress.is_empty() {
-        let runs: Vec<String> = in_progress
-            .iter()
-            .map(|(name, reached)| format!("{name} at iteration {reached} of {budget}"))
-            .collect();
         writeln!(
             md,
             "- Stopped part-way, left out above: {}. `scripts/reproduce.sh` resumes each from the state in its \
              `unfinished/` folder.",
-            runs.join(", ")
+            part_way(&in_progress, Some(budget))
         )?;
     }
     for recipe in recipes {
@@ -1435,7 +1434,7 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
          its waits between them left out). Runs that went in parallel, one per core, include the contention of their neighbours. All \
          {} runs together trained for {:.1} hours.\n",
         experiments.len(),
-        experiments.iter().map(|e| e.metrics.last("wall_s")).filter(|w| w.is_finite()).sum::<f64>() / 3600.0
+        training_hours(&experiments)
     )?;
     writeln!(md, "| run | iterations | transitions | wall time |")?;
     writeln!(md, "|---|---:|---:|---:|")?;
@@ -1663,7 +1662,7 @@ mod tests {
             "{section}"
         );
         assert!(
-            section.contains("FAM-HGNN beats every other agent: **does not hold here**"),
+            section.contains("FAM-HGNN beats every GNN- and MLP-based agent **does not hold here**"),
             "{section}"
         );
         assert!(
