@@ -214,10 +214,13 @@ if ! grep -q "\"episodes\": $episodes," "$exp/apf.json" 2>/dev/null; then
   mv "$exp/apf.json.tmp" "$exp/apf.json"
 fi
 
-# RESULTS.md: the paper config's runs, and each other recipe's as a table of its own.
+# RESULTS.md: the paper config's runs, and each other recipe's as a table of
+# its own: a folder results/experiments-NAME whose runs say they were trained
+# from NAME (not, say, results/experiments-10it, an earlier budget's).
 recipes=()
 for d in "$out"/results/experiments-*/; do
-  [ -d "$d" ] && recipes+=(--recipe-dir "${d%/}")
+  d="${d%/}" name="${d##*/experiments-}"
+  if grep -qs "\"recipe\": \"$name\"" "$d"/*/info.json; then recipes+=(--recipe-dir "$d"); fi
 done
 if ! compgen -G "$out/results/experiments/*/info.json" > /dev/null; then
   say "no run of configs/paper.toml in $out/results/experiments, which RESULTS.md is built on: not written" \
