@@ -210,8 +210,8 @@ echo "$names" | xargs -P "$jobs" -I{} bash -c 'run_one "$@"' _ {}
 
 say "APF, the learning-free baseline"
 if ! grep -q "\"episodes\": $episodes," "$exp/apf.json" 2>/dev/null; then
-  "$bin/actor" eval --policy apf --obstacles 3,5,7,9,11,13 --episodes "$episodes" --json > "$exp/apf.json.tmp"
-  mv "$exp/apf.json.tmp" "$exp/apf.json"
+  "$bin/actor" eval --policy apf --obstacles 3,5,7,9,11,13 --episodes "$episodes" --json > "$exp/apf.json.tmp.$$"
+  mv "$exp/apf.json.tmp.$$" "$exp/apf.json"
 fi
 
 # RESULTS.md: the paper config's runs, and each other recipe's as a table of
