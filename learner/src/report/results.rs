@@ -802,6 +802,19 @@ fn write_recipe(
     writeln!(md)?;
 
     writeln!(md, "### The paper's claims under `configs/{name}.toml`\n")?;
+    let fewest = MODELS
+        .iter()
+        .filter_map(|m| groups.get(*m).map(Vec::len))
+        .min()
+        .unwrap_or(0);
+    if fewest < 5 {
+        writeln!(
+            md,
+            "With as few as {fewest} seed{} of a model, a bootstrap interval over seeds resamples so few values \
+             that it is narrow by construction: read these verdicts as provisional.\n",
+            if fewest == 1 { "" } else { "s" }
+        )?;
+    }
     for mode in modes {
         writeln!(md, "{}:\n", mode.describe())?;
         write_fam_hgnn_claim(md, &groups, &models, &counts, mode)?;
