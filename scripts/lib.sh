@@ -7,15 +7,17 @@ last_iteration() {
   case "$last" in '' | *[!0-9]*) echo 0 ;; *) echo "$last" ;; esac
 }
 
-# The iteration count of a resolved config (a run directory's config.toml).
-config_iterations() {
-  sed -n 's/^iterations = \([0-9][0-9]*\)$/\1/p' "$1" 2>/dev/null | head -n 1
+# config_value BIN CONFIG FIELD: the value of a dotted field (`ppo.iterations`)
+# of CONFIG as BIN's learner resolves it, the SPEC default where the file sets
+# none: scripts read no config themselves.
+config_value() {
+  "$1/learner" config --config "$2" --get "$3"
 }
 
-# keeps_average CONFIG: the resolved config keeps a moving average of the
-# weights (`ppo.ema_decay` above 0), which `actor eval` then plays.
+# keeps_average BIN CONFIG: CONFIG keeps a moving average of the weights
+# (`ppo.ema_decay` above 0), which `actor eval` then plays.
 keeps_average() {
-  awk -F' = ' '$1 == "ema_decay" { found = 1; exit !($2 + 0 > 0) } END { if (!found) exit 1 }' "$1" 2>/dev/null
+  awk -v decay="$(config_value "$1" "$2" ppo.ema_decay)" 'BEGIN { exit !(decay + 0 > 0) }'
 }
 
 # finished DIR TARGET [CHECKPOINT]: DIR holds a final checkpoint (named
@@ -38,7 +40,7 @@ train_to() {
     rm -rf "$dir"
     "$bin/learner" train --config "$config" --run-dir "$dir" "${stop[@]}" --no-progress >> "$log" 2>&1 || return 1
   fi
-  [ -n "$target" ] || target="$(config_iterations "$dir/config.toml")"
+  [ -n "$target" ] || target="$(config_value "$bin" "$dir/config.toml" ppo.iterations)"
   local reached
   reached="$(last_iteration "$dir")"
   if [ "$reached" != "$target" ]; then

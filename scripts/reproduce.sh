@@ -41,7 +41,7 @@ out="$root"
 budget=
 jobs="$(nproc)"
 recipe="$root/configs/paper.toml"
-studies=
+studies=1
 study_seeds=3
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -68,15 +68,18 @@ if [ "$recipe" != "$(cd "$root/configs" && pwd)/paper.toml" ]; then
   case "$recipe_name" in ''|*[!A-Za-z0-9_-]*) echo "reproduce.sh: --config $recipe: name the file with letters, digits, '-' and '_'" >&2; exit 2 ;; esac
   studies=0
 fi
-[ -n "$studies" ] || studies=1
-# The config's iterations (the paper's 300), or two short ones for --quick,
-# unless --budget says.
+if [ -z "${FAM_HGNN_BIN:-}" ]; then
+  cargo build --release --quiet --manifest-path "$root/Cargo.toml" -p learner -p actor
+fi
+bin="${FAM_HGNN_BIN:-$root/target/release}"
+# The recipe's own iterations (its file's or the SPEC default, as the learner
+# resolves them; a config it rejects stops here), or two short ones for
+# --quick, unless --budget says.
 if [ -z "$budget" ]; then
   if [ "$quick" = 1 ]; then
     budget=2
   else
-    budget="$(awk -F' = ' '/^\[/ { t = $0; sub(/\].*/, "]", t) } t == "[ppo]" && $1 == "iterations" { print $2 + 0; exit }' "$recipe")"
-    [ -n "$budget" ] || budget=300
+    budget="$(config_value "$bin" "$recipe" ppo.iterations)"
   fi
 fi
 for v in "$seeds" "$budget" "$jobs" "$study_seeds"; do
@@ -93,10 +96,6 @@ exp="$out/results/experiments${recipe_name:+-$recipe_name}"
 [ -z "$recipe_name" ] || runs="$runs-$recipe_name"
 mkdir -p "$runs" "$exp"
 
-if [ -z "${FAM_HGNN_BIN:-}" ]; then
-  cargo build --release --quiet --manifest-path "$root/Cargo.toml" -p learner -p actor
-fi
-bin="${FAM_HGNN_BIN:-$root/target/release}"
 say() { echo "reproduce.sh: $*" >&2; }
 # The commit whose binaries train: a COMMIT file beside FAM_HGNN_BIN's
 # binaries, or this checkout when the script built them.
@@ -197,7 +196,7 @@ run_one() {
   done
   say "$name: evaluated ($episodes episodes a count, mean and sample; rechecked at 7 on other scenes)"
 }
-export -f run_one say last_iteration config_iterations finished train_to save_unfinished restore_unfinished
+export -f run_one say last_iteration config_value finished train_to save_unfinished restore_unfinished
 export runs exp bin budget episodes resume_files
 
 names="$(experiments)"

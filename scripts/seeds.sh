@@ -80,7 +80,7 @@ one_seed() {
   if [ "$quick" = 1 ]; then set_key "$cfg" ppo n_steps 1024; fi
   # (A study written before the checkpoint had its seed in its name.)
   if [ -f "$done_dir/final.safetensors" ] && [ ! -f "$final" ]; then mv "$done_dir/final.safetensors" "$final"; fi
-  if finished "$done_dir" "${target:-$(config_iterations "$done_dir/config.toml")}" "$(basename "$final")"; then
+  if [ -f "$done_dir/config.toml" ] && finished "$done_dir" "${target:-$(config_value "$bin" "$done_dir/config.toml" ppo.iterations)}" "$(basename "$final")"; then
     say "$name seed $k: trained before ($done_dir)"
   else
     train_to "$bin" "$dir" "$cfg" "$target" "$log" \
@@ -95,7 +95,7 @@ one_seed() {
   # weights are evaluated too, deterministically (eval-trained-mean-*), to
   # say what the average adds on the same run.
   local evals="mean sample" weights mode part counts episodes file
-  keeps_average "$done_dir/config.toml" && evals="$evals trained-mean"
+  keeps_average "$bin" "$done_dir/config.toml" && evals="$evals trained-mean"
   for mode in $evals; do
     weights=evaluated
     [ "$mode" = trained-mean ] && weights=trained
@@ -112,7 +112,7 @@ one_seed() {
   done
   say "$name seed $k: evaluated ($at7 episodes at 7 obstacles, $others at the others; mean and sample)"
 }
-export -f one_seed say last_iteration config_iterations finished train_to set_key keeps_average
+export -f one_seed say last_iteration config_value finished train_to set_key keeps_average
 export name config runs study bin quick at7 others target
 
 say "$name: seeds $from..$((seeds - 1)), $jobs at a time; runs in $runs"

@@ -169,3 +169,35 @@ fn a_run_stopped_part_way_goes_on_from_its_saved_state_on_a_fresh_machine() {
     assert!(!saved.exists(), "the saved state goes once the run is finished");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The budget comes from the recipe as the learner resolves it, so a recipe
+/// the learner rejects stops the script before anything trains, with the
+/// field named.
+#[test]
+fn a_recipe_the_learner_rejects_stops_the_script_naming_the_field() {
+    let dir = temp_dir("reproduce-bad-recipe");
+    let recipe = dir.join("zero.toml");
+    std::fs::write(&recipe, "[ppo]\niterations = 0\n").unwrap();
+    let out = std::process::Command::new("bash")
+        .arg(root().join("scripts/reproduce.sh"))
+        .args([
+            "--config",
+            recipe.to_str().unwrap(),
+            "--models",
+            "mlp",
+            "--seeds",
+            "1",
+        ])
+        .args(["--out", dir.to_str().unwrap()])
+        .env("FAM_HGNN_BIN", bin_dir())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "the script went on: {stderr}");
+    assert!(
+        stderr.contains("ppo.iterations"),
+        "the field is not named: {stderr}"
+    );
+    assert!(!dir.join("runs").exists(), "something was set up for training");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

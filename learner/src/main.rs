@@ -227,6 +227,16 @@ enum Command {
         #[arg(long, default_value = "results/plots")]
         plots: PathBuf,
     },
+    /// Prints a config resolved (its file's values over the SPEC defaults,
+    /// validated), whole as TOML or one field's value, for scripts.
+    Config {
+        /// TOML config (default: the built-in SPEC values).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// One dotted field (`ppo.iterations`) or table (`ppo`) instead of the whole config.
+        #[arg(long)]
+        get: Option<String>,
+    },
     /// Writes a seed study's report (scripts/seeds.sh): every seed's final
     /// checkpoint, the median, mean and IQM over seeds with intervals.
     SeedsReport {
@@ -572,6 +582,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let recipes: Vec<&std::path::Path> = recipe_dirs.iter().map(PathBuf::as_path).collect();
             learner::report::results::write_results(&dir, &recipes, &out, &plots)?;
             actor::say!("wrote {}", out.display());
+            Ok(())
+        }
+        Command::Config { config, get } => {
+            let resolved = match &config {
+                Some(p) => Config::load(p)?,
+                None => Config::default(),
+            };
+            match get {
+                Some(field) => println!("{}", resolved.value_at(&field).map_err(anyhow::Error::msg)?),
+                None => print!("{}", resolved.to_toml()),
+            }
             Ok(())
         }
         Command::SeedsReport { dir, out, plots } => {

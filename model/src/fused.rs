@@ -17,7 +17,9 @@ use shm_types::NODE_FEATURES;
 
 use crate::config::Activation;
 
-use crate::lanes::{fma_lanes, fma_scalar, lanes_mut, load_group, GroupedNetwork, GroupedOp, L, LANES, ZERO};
+use crate::lanes::{
+    fma_lanes, fma_scalar, lanes_mut, load_group, Avx2, GroupedNetwork, GroupedOp, L, LANES, ZERO,
+};
 use wide::f32x8 as V;
 
 /// Offsets of one layer's parameters in the flat vector (the `ParamSet`
@@ -439,8 +441,8 @@ impl FusedGnn {
         first: usize,
     ) -> Group {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2, checked just above.
+        if Avx2::detect().is_some() {
+            // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
             return unsafe { self.forward_group_avx2(p, nodes, att, b, n, first) };
         }
         self.forward_group(p, nodes, att, b, n, first)
@@ -463,8 +465,8 @@ impl FusedGnn {
     /// [`FusedGnn::backward_group`], compiled for AVX2 where the CPU has it.
     fn backward_group_fast(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [L], scratch: &mut BackScratch) {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2, checked just above.
+        if Avx2::detect().is_some() {
+            // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
             return unsafe { self.backward_group_avx2(p, g, dr, dp, scratch) };
         }
         self.backward_group(p, g, dr, dp, scratch)

@@ -19,7 +19,7 @@ use crate::fused::{
     activate, activation_back, add_bias, eq19_readout, eq19_readout_back, linear_back, matvec_acc, wanted,
     weighted_rows_acc, zeroed,
 };
-use crate::lanes::{lanes_mut, load_group, GroupedNetwork, GroupedOp, L, LANES, ZERO};
+use crate::lanes::{lanes_mut, load_group, Avx2, GroupedNetwork, GroupedOp, L, LANES, ZERO};
 use wide::f32x8 as V;
 
 /// One layer's place in the flat parameters (`Dense::flat` of the layers:
@@ -107,8 +107,8 @@ impl FusedGcn {
         first: usize,
     ) -> Group {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2, checked just above.
+        if Avx2::detect().is_some() {
+            // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
             return unsafe { self.forward_group_avx2(p, nodes, adj, b, n, first) };
         }
         self.forward_group(p, nodes, adj, b, n, first)
@@ -131,8 +131,8 @@ impl FusedGcn {
     /// [`FusedGcn::backward_group`], compiled for AVX2 where the CPU has it.
     fn backward_group_fast(&self, p: &[f32], g: &Group, dr: &[L], dp: &mut [L], scratch: &mut BackScratch) {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2, checked just above.
+        if Avx2::detect().is_some() {
+            // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
             return unsafe { self.backward_group_avx2(p, g, dr, dp, scratch) };
         }
         self.backward_group(p, g, dr, dp, scratch)

@@ -15,6 +15,7 @@ use std::sync::{Arc, Mutex};
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
+use crate::lanes::Avx2;
 use crate::ops::{add_to_rows, f32_slice, sum_rows_into, tanh_approx, with_f32};
 
 /// `input -> hidden (tanh) -> ... -> output (linear)`, its parameters as one
@@ -84,8 +85,8 @@ impl FusedMlp {
 /// CPU has it (eight lanes instead of four, the same arithmetic).
 fn add_bias_then_tanh(y: &mut [f32], b: &[f32], tanh: bool) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2, checked just above.
+    if Avx2::detect().is_some() {
+        // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
         return unsafe { add_bias_then_tanh_avx2(y, b, tanh) };
     }
     add_bias_then_tanh_any(y, b, tanh)

@@ -81,8 +81,8 @@ impl Avx2 {
 #[inline(always)]
 pub fn exp_lanes(x: L) -> L {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2, checked just above.
+    if Avx2::detect().is_some() {
+        // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
         return unsafe { exp_avx2(x) };
     }
     f32x8::new(x).exp().to_array()

@@ -170,6 +170,35 @@ impl Config {
         walk("", &value(self), &value(other))
     }
 
+    /// The resolved value of a dotted field (`ppo.iterations`, or a whole
+    /// table such as `ppo`) as TOML text, so that scripts read a recipe's
+    /// values, defaults included, from the one place that defines them.
+    pub fn value_at(&self, field: &str) -> Result<String, String> {
+        let mut value = toml::Value::try_from(self).expect("a Config always serialises");
+        for (depth, key) in field.split('.').enumerate() {
+            let toml::Value::Table(mut table) = value else {
+                let parent = field.split('.').take(depth).collect::<Vec<_>>().join(".");
+                return Err(format!(
+                    "`{parent}` is a value, not a table, so `{field}` names nothing"
+                ));
+            };
+            value = table.remove(key).ok_or_else(|| {
+                let mut keys: Vec<&String> = table.keys().collect();
+                keys.sort();
+                let keys: Vec<&str> = keys.into_iter().map(String::as_str).collect();
+                format!(
+                    "no field `{field}` in the config (`{key}` is none of: {})",
+                    keys.join(", ")
+                )
+            })?;
+        }
+        Ok(match value {
+            toml::Value::Table(table) => toml::to_string_pretty(&table).expect("a table serialises"),
+            toml::Value::String(s) => s,
+            other => other.to_string(),
+        })
+    }
+
     /// Checks every section, then what one section asks of another.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.world.validate()?;
@@ -216,6 +245,40 @@ impl Config {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_dotted_field_reads_its_resolved_value_and_a_wrong_one_is_named() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/reliable.toml");
+        let reliable = Config::load(&path).expect("configs/reliable.toml loads");
+        assert_eq!(
+            reliable.value_at("ppo.iterations"),
+            Ok(reliable.ppo.iterations.to_string())
+        );
+        let spec = Config::default();
+        assert_eq!(
+            spec.value_at("ppo.iterations"),
+            Ok(spec.ppo.iterations.to_string())
+        );
+        assert_ne!(
+            reliable.ppo.iterations, spec.ppo.iterations,
+            "the recipe sets its own"
+        );
+        // Strings without their quotes, a table as TOML.
+        assert_eq!(spec.value_at("model.kind").as_deref(), Ok("fam-hgnn"));
+        let ppo = spec.value_at("ppo").expect("a table");
+        assert!(
+            ppo.lines()
+                .any(|l| l == format!("iterations = {}", spec.ppo.iterations)),
+            "{ppo}"
+        );
+        let unknown = spec.value_at("ppo.iteration").unwrap_err();
+        assert!(
+            unknown.contains("`ppo.iteration`") && unknown.contains("iterations"),
+            "{unknown}"
+        );
+        let too_deep = spec.value_at("ppo.iterations.x").unwrap_err();
+        assert!(too_deep.contains("`ppo.iterations` is a value"), "{too_deep}");
+    }
 
     #[test]
     fn the_committed_paper_config_is_the_default() {
