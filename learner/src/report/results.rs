@@ -852,191 +852,300 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
         in_progress,
     } = load_experiments(dir)?;
     anyhow::ensure!(!experiments.is_empty(), "no experiment in {}", dir.display());
-    let apf = read_transfer(&dir.join("apf.json")).ok();
     std::fs::create_dir_all(plots)?;
     actor::tools::font::register_plot_font()?;
-    let rel = |p: &Path| -> String {
-        let base = out.parent().unwrap_or(Path::new("."));
-        p.strip_prefix(base).unwrap_or(p).display().to_string()
-    };
-
-    let groups = by_group(&experiments);
-    let models: Vec<&str> = MODELS
-        .iter()
-        .copied()
-        .filter(|m| groups.contains_key(*m))
-        .collect();
-    let first = &experiments[0].info;
-    // Episodes per count as evaluated (a run re-evaluated after training
-    // says so in its evaluation, not in info.json).
-    let episodes = experiments[0].episodes.unwrap_or(first.episodes);
-    let budget = first.budget;
-    let transitions = experiments[0].metrics.last("transitions");
-    let seeds_of = |g: &str| groups.get(g).map_or(0, Vec::len);
-
+    let report = Report::of(dir, out, plots, &experiments);
     let mut md = String::new();
-    writeln!(md, "# Results: the paper's experiments, rerun here\n")?;
-    writeln!(
-        md,
-        "Produced by `scripts/reproduce.sh{}` and `learner results`; every figure below is read from the runs' \
-         `metrics.csv` and evaluations in `{}`. Machine: {}.\n",
-        if first.quick == 1 { " --quick" } else { "" },
-        rel(dir),
-        // The machine the runs were trained on, which reproduce.sh records.
-        std::fs::read_to_string(dir.join("machine.txt"))
-            .map(|m| m.trim().to_string())
-            .unwrap_or_else(|_| crate::report::benchmarks::machine())
-    )?;
-    if first.quick == 1 {
-        writeln!(md, "**A quick run**: a couple of short iterations and 10 evaluation episodes, to check the pipeline. Its figures say nothing about the methods.\n")?;
+    report.write_budget(&mut md)?;
+    report.write_size_transfer(&mut md)?;
+    report.write_every_seed(&mut md)?;
+    report.write_training_curves(&mut md)?;
+    report.write_fam_ablation(&mut md)?;
+    let studies = report.write_studies(&mut md)?;
+    report.write_mixed_sizes(&mut md)?;
+    report.write_claims(&mut md, &studies)?;
+    report.write_left_out(&mut md, &unfinished, &in_progress)?;
+    for recipe in recipes {
+        write_recipe(&mut md, recipe, &report.groups, plots, &|p| report.rel(p))?;
     }
-    writeln!(
-        md,
-        "**Budget.** Every run trains `configs/paper.toml` (its model swapped, its seed set) for the same {budget} \
-         iterations ({} transitions){}. Evaluation: each run's final checkpoint, {} episodes per obstacle count \
-         {}, evaluation seed 0 (the same scenes for every model, none of them seen in training or validation). \
-         Rerunning `scripts/reproduce.sh --budget N` \
-         with a larger N resumes every run where it stopped.\n",
-        crate::report::benchmarks::thousands(transitions),
-        if budget < 300 {
-            format!(
-                ", not the paper's 300: the time one session had for {} runs on this machine. At this budget the \
-                 runs are early in training (FAM-HGNN's own 300-iteration run is in `results/README.md`), so the \
-                 comparisons below are of early learning, not of final performance",
-                experiments.len()
-            )
-        } else {
-            String::new()
-        },
-        episodes,
-        if experiments.iter().any(|e| e.sampled.is_some()) {
-            "with the deterministic policy (the Gaussian's mean) and again with sampled actions"
-        } else {
-            "with the deterministic policy (the Gaussian's mean)"
-        }
-    )?;
+    report.write_runs(&mut md)?;
+    std::fs::write(out, md).with_context(|| format!("cannot write {}", out.display()))?;
+    Ok(())
+}
 
-    // Table 6.
-    let counts = counts_evaluated(&experiments);
-    let runs_of = |g: &str| -> &[&Experiment] { groups.get(g).map_or(&[], Vec::as_slice) };
-    let success = |g: &str, n: u64, mode: Mode| success_of(runs_of(g), n, mode);
-    let mean_return = |g: &str, n: u64| -> Option<f64> {
-        let r: Vec<f64> = evaluations_of(runs_of(g), n, Mode::Deterministic)
+/// What every section of RESULTS.md about the paper config's runs reads:
+/// the runs by group, the obstacle counts and modes they were evaluated at,
+/// APF on the same scenes, and where the file and its plots go.
+struct Report<'a> {
+    dir: &'a Path,
+    out: &'a Path,
+    plots: &'a Path,
+    experiments: &'a [Experiment],
+    groups: BTreeMap<String, Vec<&'a Experiment>>,
+    /// The paper's models that have runs, in the paper's order.
+    models: Vec<&'static str>,
+    counts: Vec<u64>,
+    modes: Vec<Mode>,
+    apf: Option<Transfer>,
+    /// Episodes per count as evaluated (a run re-evaluated after training
+    /// says so in its evaluation, not in info.json).
+    episodes: usize,
+    /// Iterations of every run.
+    budget: usize,
+}
+
+/// A sensitivity study (readout or head sizes): its group prefix, the base
+/// FAM-HGNN runs of its seeds and its variants' groups, for the claims.
+struct Study<'a> {
+    prefix: &'static str,
+    base: Vec<&'a Experiment>,
+    variants: Vec<&'a String>,
+}
+
+impl<'a> Report<'a> {
+    fn of(dir: &'a Path, out: &'a Path, plots: &'a Path, experiments: &'a [Experiment]) -> Self {
+        let groups = by_group(experiments);
+        let models = MODELS
             .iter()
-            .map(|e| e.mean_return)
+            .copied()
+            .filter(|m| groups.contains_key(*m))
             .collect();
-        (!r.is_empty()).then(|| mean(&r))
-    };
-    let has_sampled = experiments.iter().any(|e| e.sampled.is_some());
-    let modes: Vec<Mode> = if has_sampled {
-        vec![Mode::Deterministic, Mode::Sampled]
-    } else {
-        vec![Mode::Deterministic]
-    };
-    writeln!(md, "## Size transfer (the paper's Table 6)\n")?;
-    writeln!(
-        md,
-        "Success rate of each model trained at 7 obstacles and run unchanged at other counts: the mean over \
-         seeds, in brackets its bootstrap 95% interval over seeds, then the interquartile mean (IQM; the mean of \
-         the middle half of the seeds). The MLP takes 7 obstacles only. Bold: the best mean per column. Every \
-         seed is listed below the tables.\n"
-    )?;
-    let missing = missing_models(&groups);
-    if !missing.is_empty() {
-        writeln!(
-            md,
-            "Of the paper's nine methods, not trained at this budget yet: {}.\n",
-            missing.join(", ")
-        )?;
-    }
-    write_size_transfer(&mut md, &groups, &models, &counts, &modes, apf.as_ref())?;
-    writeln!(
-        md,
-        "Mean episodic return of the deterministic policy (mean over seeds), the paper's second figure of Table 6:\n"
-    )?;
-    write!(md, "| model |")?;
-    for n in &counts {
-        write!(md, " {n} |")?;
-    }
-    writeln!(md)?;
-    writeln!(md, "|---|{}", "---:|".repeat(counts.len()))?;
-    for m in &models {
-        write!(md, "| {} |", paper_name(m))?;
-        for &n in &counts {
-            write!(
-                md,
-                " {} |",
-                mean_return(m, n).map_or("n/a".into(), |r| format!("{r:.1}"))
-            )?;
+        let modes = if experiments.iter().any(|e| e.sampled.is_some()) {
+            vec![Mode::Deterministic, Mode::Sampled]
+        } else {
+            vec![Mode::Deterministic]
+        };
+        Self {
+            dir,
+            out,
+            plots,
+            experiments,
+            counts: counts_evaluated(experiments),
+            models,
+            modes,
+            apf: read_transfer(&dir.join("apf.json")).ok(),
+            episodes: experiments[0].episodes.unwrap_or(experiments[0].info.episodes),
+            budget: experiments[0].info.budget,
+            groups,
         }
-        writeln!(md)?;
     }
-    if let Some(a) = &apf {
-        write!(md, "| APF (no learning) |")?;
-        for &n in &counts {
-            write!(
-                md,
-                " {} |",
-                a.get(&n)
-                    .map_or("n/a".into(), |e| format!("{:.1}", e.mean_return))
-            )?;
-        }
-        writeln!(md)?;
-    }
-    writeln!(md)?;
 
-    // Every seed, unpicked.
-    writeln!(md, "### Every seed at 7 obstacles\n")?;
-    writeln!(
-        md,
-        "Each run's final checkpoint (none picked), {episodes} episodes, with the Wilson 95% interval of its success \
-         rate.\n"
-    )?;
-    let rechecked = experiments.iter().any(|e| e.recheck.iter().any(Option::is_some));
-    if rechecked {
-        writeln!(
-            md,
-            "| model | seed | deterministic | sampled | on other scenes (seed 1): deterministic / sampled | training \
-             success (last 100 episodes) | wall time | trained by |"
-        )?;
-        writeln!(md, "|---|---:|---:|---:|---:|---:|---:|---|")?;
-    } else {
-        writeln!(
-            md,
-            "| model | seed | deterministic | sampled | training success (last 100 episodes) | wall time | trained by |"
-        )?;
-        writeln!(md, "|---|---:|---:|---:|---:|---:|---|")?;
+    /// `p` as a link from the written file.
+    fn rel(&self, p: &Path) -> String {
+        let base = self.out.parent().unwrap_or(Path::new("."));
+        p.strip_prefix(base).unwrap_or(p).display().to_string()
     }
-    let mut tally = RecheckTally::default();
-    for m in &models {
-        for e in &groups[*m] {
-            let rows = e.rows_at_seven();
-            let mut again = String::new();
-            if rechecked {
-                let cells: Vec<String> = rows
-                    .iter()
-                    .map(|&(mode, row, re)| {
-                        let Some(re) = re else { return "-".into() };
-                        let verdict = row.and_then(|row| recheck_verdict(row, re));
-                        let name = format!("{} seed {} ({mode})", paper_name(m), e.info.seed);
-                        match verdict.map(|v| tally.add(name, v)) {
-                            Some(false) => format!("{:.1}% (outside)", 100.0 * re.success),
-                            _ => format!("{:.1}%", 100.0 * re.success),
-                        }
-                    })
-                    .collect();
-                again = format!(" {} |", cells.join(" / "));
-            }
-            writeln!(md, "{}", seed_row(m, e, &again))?;
+
+    fn runs_of(&self, group: &str) -> &[&'a Experiment] {
+        self.groups.get(group).map_or(&[], Vec::as_slice)
+    }
+
+    fn success(&self, group: &str, n: u64, mode: Mode) -> Option<OverSeeds> {
+        success_of(self.runs_of(group), n, mode)
+    }
+
+    fn quick(&self) -> bool {
+        self.experiments[0].info.quick == 1
+    }
+
+    /// The title, the machine and the budget every run trained for.
+    fn write_budget(&self, md: &mut String) -> anyhow::Result<()> {
+        let (budget, experiments) = (self.budget, self.experiments);
+        writeln!(md, "# Results: the paper's experiments, rerun here\n")?;
+        writeln!(
+            md,
+            "Produced by `scripts/reproduce.sh{}` and `learner results`; every figure below is read from the runs' \
+             `metrics.csv` and evaluations in `{}`. Machine: {}.\n",
+            if self.quick() { " --quick" } else { "" },
+            self.rel(self.dir),
+            // The machine the runs were trained on, which reproduce.sh records.
+            std::fs::read_to_string(self.dir.join("machine.txt"))
+                .map(|m| m.trim().to_string())
+                .unwrap_or_else(|_| crate::report::benchmarks::machine())
+        )?;
+        if self.quick() {
+            writeln!(md, "**A quick run**: a couple of short iterations and 10 evaluation episodes, to check the pipeline. Its figures say nothing about the methods.\n")?;
         }
+        writeln!(
+            md,
+            "**Budget.** Every run trains `configs/paper.toml` (its model swapped, its seed set) for the same {budget} \
+             iterations ({} transitions){}. Evaluation: each run's final checkpoint, {} episodes per obstacle count \
+             {}, evaluation seed 0 (the same scenes for every model, none of them seen in training or validation). \
+             Rerunning `scripts/reproduce.sh --budget N` \
+             with a larger N resumes every run where it stopped.\n",
+            crate::report::benchmarks::thousands(experiments[0].metrics.last("transitions")),
+            if budget < 300 {
+                format!(
+                    ", not the paper's 300: the time one session had for {} runs on this machine. At this budget the \
+                     runs are early in training (FAM-HGNN's own 300-iteration run is in `results/README.md`), so the \
+                     comparisons below are of early learning, not of final performance",
+                    experiments.len()
+                )
+            } else {
+                String::new()
+            },
+            self.episodes,
+            if self.modes.contains(&Mode::Sampled) {
+                "with the deterministic policy (the Gaussian's mean) and again with sampled actions"
+            } else {
+                "with the deterministic policy (the Gaussian's mean)"
+            }
+        )?;
+        Ok(())
     }
-    writeln!(md)?;
-    if tally.checked > 0 {
-        let t = &tally;
+
+    /// Table 6: success at each count, then the mean episodic return.
+    fn write_size_transfer(&self, md: &mut String) -> anyhow::Result<()> {
+        let counts = &self.counts;
+        writeln!(md, "## Size transfer (the paper's Table 6)\n")?;
+        writeln!(
+            md,
+            "Success rate of each model trained at 7 obstacles and run unchanged at other counts: the mean over \
+             seeds, in brackets its bootstrap 95% interval over seeds, then the interquartile mean (IQM; the mean of \
+             the middle half of the seeds). The MLP takes 7 obstacles only. Bold: the best mean per column. Every \
+             seed is listed below the tables.\n"
+        )?;
+        let missing = missing_models(&self.groups);
+        if !missing.is_empty() {
+            writeln!(
+                md,
+                "Of the paper's nine methods, not trained at this budget yet: {}.\n",
+                missing.join(", ")
+            )?;
+        }
+        write_size_transfer(
+            md,
+            &self.groups,
+            &self.models,
+            counts,
+            &self.modes,
+            self.apf.as_ref(),
+        )?;
+        writeln!(
+            md,
+            "Mean episodic return of the deterministic policy (mean over seeds), the paper's second figure of Table 6:\n"
+        )?;
+        let mean_return = |g: &str, n: u64| -> Option<f64> {
+            let r: Vec<f64> = evaluations_of(self.runs_of(g), n, Mode::Deterministic)
+                .iter()
+                .map(|e| e.mean_return)
+                .collect();
+            (!r.is_empty()).then(|| mean(&r))
+        };
+        write!(md, "| model |")?;
+        for n in counts {
+            write!(md, " {n} |")?;
+        }
+        writeln!(md)?;
+        writeln!(md, "|---|{}", "---:|".repeat(counts.len()))?;
+        for m in &self.models {
+            write!(md, "| {} |", paper_name(m))?;
+            for &n in counts {
+                write!(
+                    md,
+                    " {} |",
+                    mean_return(m, n).map_or("n/a".into(), |r| format!("{r:.1}"))
+                )?;
+            }
+            writeln!(md)?;
+        }
+        if let Some(a) = &self.apf {
+            write!(md, "| APF (no learning) |")?;
+            for &n in counts {
+                write!(
+                    md,
+                    " {} |",
+                    a.get(&n)
+                        .map_or("n/a".into(), |e| format!("{:.1}", e.mean_return))
+                )?;
+            }
+            writeln!(md)?;
+        }
+        writeln!(md)?;
+        Ok(())
+    }
+
+    /// Every seed at 7 obstacles, unpicked, with its recheck on other scenes
+    /// and the command that rechecks it; then how APF's episodes end.
+    fn write_every_seed(&self, md: &mut String) -> anyhow::Result<()> {
+        let (episodes, models, groups) = (self.episodes, &self.models, &self.groups);
+        writeln!(md, "### Every seed at 7 obstacles\n")?;
+        writeln!(
+            md,
+            "Each run's final checkpoint (none picked), {episodes} episodes, with the Wilson 95% interval of its success \
+             rate.\n"
+        )?;
+        let rechecked = self
+            .experiments
+            .iter()
+            .any(|e| e.recheck.iter().any(Option::is_some));
+        if rechecked {
+            writeln!(
+                md,
+                "| model | seed | deterministic | sampled | on other scenes (seed 1): deterministic / sampled | training \
+                 success (last 100 episodes) | wall time | trained by |"
+            )?;
+            writeln!(md, "|---|---:|---:|---:|---:|---:|---:|---|")?;
+        } else {
+            writeln!(
+                md,
+                "| model | seed | deterministic | sampled | training success (last 100 episodes) | wall time | trained by |"
+            )?;
+            writeln!(md, "|---|---:|---:|---:|---:|---:|---|")?;
+        }
+        let mut tally = RecheckTally::default();
+        for m in models {
+            for e in &groups[*m] {
+                let rows = e.rows_at_seven();
+                let mut again = String::new();
+                if rechecked {
+                    let cells: Vec<String> = rows
+                        .iter()
+                        .map(|&(mode, row, re)| {
+                            let Some(re) = re else { return "-".into() };
+                            let verdict = row.and_then(|row| recheck_verdict(row, re));
+                            let name = format!("{} seed {} ({mode})", paper_name(m), e.info.seed);
+                            match verdict.map(|v| tally.add(name, v)) {
+                                Some(false) => format!("{:.1}% (outside)", 100.0 * re.success),
+                                _ => format!("{:.1}%", 100.0 * re.success),
+                            }
+                        })
+                        .collect();
+                    again = format!(" {} |", cells.join(" / "));
+                }
+                writeln!(md, "{}", seed_row(m, e, &again))?;
+            }
+        }
+        writeln!(md)?;
+        if tally.checked > 0 {
+            self.write_recheck_tally(md, &tally)?;
+        }
+        writeln!(
+            md,
+            "To check a row on scenes it was not measured on: `actor eval --policy {dir}/<run>/final.safetensors \
+             --obstacles 7 --episodes {episodes} --seed 1` (and `--mode sample` for the sampled column; the checkpoint \
+             carries its config); `scripts/reproduce.sh` writes it as the run's `recheck.json` and \
+             `recheck-sample.json`, the column \"on other scenes\" above. Evaluation seed 1 plays other scenes than \
+             seed 0, which gave the rows, and none that training (its own seed stream) or validation (scene seed \
+             1000) played. Two independent evaluations of {episodes} episodes \
+             land more than one 95% interval's half-width apart about one time in six, so a few rows of a table \
+             this size are expected outside.\n",
+            dir = self.dir.display()
+        )?;
+        if let Ok(text) = std::fs::read_to_string(self.dir.join("apf.json")) {
+            write_apf_outcomes(md, &serde_json::from_str(&text)?)?;
+        }
+        Ok(())
+    }
+
+    /// How many rows the rechecks on other scenes confirm, the models' and
+    /// then the studies' runs.
+    fn write_recheck_tally(&self, md: &mut String, t: &RecheckTally) -> anyhow::Result<()> {
         write!(
             md,
-            "On other scenes (evaluation seed 1, {episodes} episodes each), {} of {} rows fall inside their \
+            "On other scenes (evaluation seed 1, {} episodes each), {} of {} rows fall inside their \
              row's 95% interval",
+            self.episodes,
             t.checked - t.outside.len(),
             t.checked
         )?;
@@ -1056,9 +1165,10 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
         }
         // The studies' runs (readout, head sizes, mixed sizes), rechecked alike.
         let mut studies = RecheckTally::default();
-        for e in experiments
+        for e in self
+            .experiments
             .iter()
-            .filter(|e| !models.contains(&e.group().as_str()))
+            .filter(|e| !self.models.contains(&e.group().as_str()))
         {
             for (mode, row, re) in e.rows_at_seven() {
                 if let Some(verdict) = row.zip(re).and_then(|(row, re)| recheck_verdict(row, re)) {
@@ -1080,77 +1190,66 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
             }
         }
         writeln!(md, "\n")?;
-    }
-    writeln!(
-        md,
-        "To check a row on scenes it was not measured on: `actor eval --policy {dir}/<run>/final.safetensors \
-         --obstacles 7 --episodes {episodes} --seed 1` (and `--mode sample` for the sampled column; the checkpoint \
-         carries its config); `scripts/reproduce.sh` writes it as the run's `recheck.json` and \
-         `recheck-sample.json`, the column \"on other scenes\" above. Evaluation seed 1 plays other scenes than \
-         seed 0, which gave the rows, and none that training (its own seed stream) or validation (scene seed \
-         1000) played. Two independent evaluations of {episodes} episodes \
-         land more than one 95% interval's half-width apart about one time in six, so a few rows of a table \
-         this size are expected outside.\n",
-        dir = dir.display()
-    )?;
-    if let Ok(text) = std::fs::read_to_string(dir.join("apf.json")) {
-        write_apf_outcomes(&mut md, &serde_json::from_str(&text)?)?;
+        Ok(())
     }
 
-    // Fig. 9: every model's training curves.
-    let training_png = plots.join("training.png");
-    let series: Vec<(String, Vec<&MetricsTable>)> = models
-        .iter()
-        .map(|m| (paper_name(m), groups[*m].iter().map(|e| &e.metrics).collect()))
-        .collect();
-    curves_png(
-        &training_png,
-        "training curves (mean, min-max over seeds)",
-        &series,
-    )?;
-    writeln!(md, "## Training curves (the paper's Fig. 9)\n")?;
-    writeln!(
-        md,
-        "Mean episodic return and success rate of the last 100 training episodes, against transitions.\n"
-    )?;
-    writeln!(md, "![training curves]({})\n", rel(&training_png))?;
-    writeln!(
-        md,
-        "| model | seeds | return (last 100 episodes) | success (last 100) | wall time per run |"
-    )?;
-    writeln!(md, "|---|---:|---:|---:|---:|")?;
-    for m in &models {
-        let g = &groups[*m];
+    /// Fig. 9: every model's training curves and its last figures.
+    fn write_training_curves(&self, md: &mut String) -> anyhow::Result<()> {
+        let groups = &self.groups;
+        let training_png = self.plots.join("training.png");
+        let series: Vec<(String, Vec<&MetricsTable>)> = self
+            .models
+            .iter()
+            .map(|m| (paper_name(m), groups[*m].iter().map(|e| &e.metrics).collect()))
+            .collect();
+        curves_png(
+            &training_png,
+            "training curves (mean, min-max over seeds)",
+            &series,
+        )?;
+        writeln!(md, "## Training curves (the paper's Fig. 9)\n")?;
         writeln!(
             md,
-            "| {} | {} | {:.1} | {:.0}% | {:.0} s |",
-            paper_name(m),
-            g.len(),
-            mean(
-                &g.iter()
-                    .map(|e| e.metrics.last("mean_return"))
-                    .collect::<Vec<_>>()
-            ),
-            100.0
-                * mean(
-                    &g.iter()
-                        .map(|e| e.metrics.last("success_rate"))
-                        .collect::<Vec<_>>()
-                ),
-            mean(&g.iter().map(|e| e.metrics.last("wall_s")).collect::<Vec<_>>()),
+            "Mean episodic return and success rate of the last 100 training episodes, against transitions.\n"
         )?;
+        writeln!(md, "![training curves]({})\n", self.rel(&training_png))?;
+        writeln!(
+            md,
+            "| model | seeds | return (last 100 episodes) | success (last 100) | wall time per run |"
+        )?;
+        writeln!(md, "|---|---:|---:|---:|---:|")?;
+        for m in &self.models {
+            let g = &groups[*m];
+            let last = |column: &str| mean(&g.iter().map(|e| e.metrics.last(column)).collect::<Vec<_>>());
+            writeln!(
+                md,
+                "| {} | {} | {:.1} | {:.0}% | {:.0} s |",
+                paper_name(m),
+                g.len(),
+                last("mean_return"),
+                100.0 * last("success_rate"),
+                last("wall_s"),
+            )?;
+        }
+        writeln!(md)?;
+        Ok(())
     }
-    writeln!(md)?;
 
-    let at7 = |g: &str, mode: Mode| success(g, 7, mode).map_or("n/a".into(), |c| c.percent(false));
-
-    // Fig. 10: the FAM ablation.
-    let pairs: Vec<(&str, &str)> = FAM_PAIRS
-        .into_iter()
-        .filter(|(a, b)| groups.contains_key(*a) && groups.contains_key(*b))
-        .collect();
-    if !pairs.is_empty() {
-        let ablation_png = plots.join("ablation.png");
+    /// Fig. 10: each backbone with FAM against it without.
+    fn write_fam_ablation(&self, md: &mut String) -> anyhow::Result<()> {
+        let groups = &self.groups;
+        let pairs: Vec<(&str, &str)> = FAM_PAIRS
+            .into_iter()
+            .filter(|(a, b)| groups.contains_key(*a) && groups.contains_key(*b))
+            .collect();
+        if pairs.is_empty() {
+            return Ok(());
+        }
+        let at7 = |g: &str, mode: Mode| {
+            self.success(g, 7, mode)
+                .map_or("n/a".into(), |c| c.percent(false))
+        };
+        let ablation_png = self.plots.join("ablation.png");
         let series: Vec<(String, Vec<&MetricsTable>)> = pairs
             .iter()
             .flat_map(|(a, b)| [*a, *b])
@@ -1158,7 +1257,7 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
             .collect();
         curves_png(&ablation_png, "FAM against no FAM", &series)?;
         writeln!(md, "## The FAM ablation (the paper's Fig. 10)\n")?;
-        writeln!(md, "![FAM ablation]({})\n", rel(&ablation_png))?;
+        writeln!(md, "![FAM ablation]({})\n", self.rel(&ablation_png))?;
         writeln!(
             md,
             "| pair | with FAM: success at 7, deterministic | without FAM | with FAM, sampled | without FAM, sampled | training return, with / without |"
@@ -1187,99 +1286,113 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
             )?;
         }
         writeln!(md)?;
+        Ok(())
     }
 
-    // Figs. 13 and 12: the sensitivity studies, beside the base FAM-HGNN.
-    // Each study's base and variants, for the claims below.
-    let mut studies: Vec<(&str, Vec<&Experiment>, Vec<&String>)> = Vec::new();
-    for (title, prefix, png, what) in [
-        (
-            "The readout (the paper's Fig. 13)",
-            "readout ",
-            "readout.png",
-            "readout",
-        ),
-        (
-            "The embedding size of the heads (the paper's Fig. 12)",
-            "heads ",
-            "embedding.png",
-            "head sizes",
-        ),
-    ] {
-        let variants: Vec<&String> = groups.keys().filter(|k| k.starts_with(prefix)).collect();
-        if variants.is_empty() || !groups.contains_key("fam-hgnn") {
-            continue;
-        }
-        // The base FAM-HGNN runs of the seeds the variants were trained with.
-        let variant_seeds: Vec<u64> = variants
-            .iter()
-            .flat_map(|v| groups[*v].iter().map(|e| e.info.seed))
-            .collect();
-        let base: Vec<&Experiment> = groups["fam-hgnn"]
-            .iter()
-            .copied()
-            .filter(|e| variant_seeds.contains(&e.info.seed))
-            .collect();
-        let base_label = if prefix == "readout " {
-            "readout eq19 (base)"
-        } else {
-            "heads [64] (base)"
-        };
-        let mut series = vec![(
-            base_label.to_string(),
-            base.iter().map(|e| &e.metrics).collect::<Vec<_>>(),
-        )];
-        for v in &variants {
-            series.push((v.to_string(), groups[*v].iter().map(|e| &e.metrics).collect()));
-        }
-        let path = plots.join(png);
-        curves_png(&path, &format!("FAM-HGNN, {what}"), &series)?;
-        writeln!(md, "## {title}\n")?;
-        writeln!(
-            md,
-            "FAM-HGNN, every other setting the paper's; the base row is FAM-HGNN's runs of the variants' seeds.\n"
-        )?;
-        writeln!(md, "![{what}]({})\n", rel(&path))?;
-        writeln!(
-            md,
-            "| {what} | seeds | training return (last 100) | success at 7 obstacles, deterministic | sampled |"
-        )?;
-        writeln!(md, "|---|---:|---:|---:|---:|")?;
-        studies.push((prefix, base.clone(), variants.clone()));
-        let rows = std::iter::once((base_label.to_string(), base.clone()))
-            .chain(variants.iter().map(|v| (v.to_string(), groups[*v].clone())));
-        for (label, runs) in rows {
-            let at = |mode: Mode| {
-                let v: Vec<f64> = runs
-                    .iter()
-                    .filter_map(|e| match mode {
-                        Mode::Deterministic => Some(&e.deterministic),
-                        Mode::Sampled => e.sampled.as_ref(),
-                    })
-                    .filter_map(|t| t.get(&7).map(|e| e.success))
-                    .collect();
-                OverSeeds::of(&v).map_or("n/a".into(), |c| c.percent(false))
+    /// Figs. 13 and 12: the sensitivity studies, beside the base FAM-HGNN;
+    /// returns each study's runs for the claims.
+    fn write_studies<'s>(&'s self, md: &mut String) -> anyhow::Result<Vec<Study<'s>>> {
+        let groups = &self.groups;
+        let mut studies = Vec::new();
+        for (title, prefix, png, what) in [
+            (
+                "The readout (the paper's Fig. 13)",
+                "readout ",
+                "readout.png",
+                "readout",
+            ),
+            (
+                "The embedding size of the heads (the paper's Fig. 12)",
+                "heads ",
+                "embedding.png",
+                "head sizes",
+            ),
+        ] {
+            let variants: Vec<&'s String> = self.groups.keys().filter(|k| k.starts_with(prefix)).collect();
+            if variants.is_empty() || !groups.contains_key("fam-hgnn") {
+                continue;
+            }
+            // The base FAM-HGNN runs of the seeds the variants were trained with.
+            let variant_seeds: Vec<u64> = variants
+                .iter()
+                .flat_map(|v| groups[*v].iter().map(|e| e.info.seed))
+                .collect();
+            let base: Vec<&'s Experiment> = groups["fam-hgnn"]
+                .iter()
+                .copied()
+                .filter(|e| variant_seeds.contains(&e.info.seed))
+                .collect();
+            let base_label = if prefix == "readout " {
+                "readout eq19 (base)"
+            } else {
+                "heads [64] (base)"
             };
+            let mut series = vec![(
+                base_label.to_string(),
+                base.iter().map(|e| &e.metrics).collect::<Vec<_>>(),
+            )];
+            for v in &variants {
+                series.push((v.to_string(), groups[*v].iter().map(|e| &e.metrics).collect()));
+            }
+            let path = self.plots.join(png);
+            curves_png(&path, &format!("FAM-HGNN, {what}"), &series)?;
+            writeln!(md, "## {title}\n")?;
             writeln!(
                 md,
-                "| {label} | {} | {:.1} | {} | {} |",
-                runs.len(),
-                mean(
-                    &runs
-                        .iter()
-                        .map(|e| e.metrics.last("mean_return"))
-                        .collect::<Vec<_>>()
-                ),
-                at(Mode::Deterministic),
-                at(Mode::Sampled),
+                "FAM-HGNN, every other setting the paper's; the base row is FAM-HGNN's runs of the variants' seeds.\n"
             )?;
+            writeln!(md, "![{what}]({})\n", self.rel(&path))?;
+            writeln!(
+                md,
+                "| {what} | seeds | training return (last 100) | success at 7 obstacles, deterministic | sampled |"
+            )?;
+            writeln!(md, "|---|---:|---:|---:|---:|")?;
+            let rows = std::iter::once((base_label.to_string(), base.clone()))
+                .chain(variants.iter().map(|v| (v.to_string(), groups[*v].clone())));
+            for (label, runs) in rows {
+                let at = |mode: Mode| {
+                    let v: Vec<f64> = runs
+                        .iter()
+                        .filter_map(|e| match mode {
+                            Mode::Deterministic => Some(&e.deterministic),
+                            Mode::Sampled => e.sampled.as_ref(),
+                        })
+                        .filter_map(|t| t.get(&7).map(|e| e.success))
+                        .collect();
+                    OverSeeds::of(&v).map_or("n/a".into(), |c| c.percent(false))
+                };
+                writeln!(
+                    md,
+                    "| {label} | {} | {:.1} | {} | {} |",
+                    runs.len(),
+                    mean(
+                        &runs
+                            .iter()
+                            .map(|e| e.metrics.last("mean_return"))
+                            .collect::<Vec<_>>()
+                    ),
+                    at(Mode::Deterministic),
+                    at(Mode::Sampled),
+                )?;
+            }
+            writeln!(md)?;
+            studies.push(Study {
+                prefix,
+                base,
+                variants,
+            });
         }
-        writeln!(md)?;
+        Ok(studies)
     }
 
-    // Beyond the paper: mixed-size training.
-    let mixed: Vec<&String> = groups.keys().filter(|k| k.contains(" mixed ")).collect();
-    if !mixed.is_empty() && groups.contains_key("fam-hgnn") {
+    /// Beyond the paper: training on mixed obstacle counts, against
+    /// FAM-HGNN trained at 7.
+    fn write_mixed_sizes(&self, md: &mut String) -> anyhow::Result<()> {
+        let (groups, counts) = (&self.groups, &self.counts);
+        let mixed: Vec<&String> = groups.keys().filter(|k| k.contains(" mixed ")).collect();
+        if mixed.is_empty() || !groups.contains_key("fam-hgnn") {
+            return Ok(());
+        }
         writeln!(md, "## Beyond the paper: mixed-size training\n")?;
         writeln!(
             md,
@@ -1287,7 +1400,7 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
              against the model trained at 7 obstacles only; deterministic success at each count over seeds.\n"
         )?;
         write!(md, "| trained on | seeds |")?;
-        for n in &counts {
+        for n in counts {
             write!(md, " {n} |")?;
         }
         writeln!(md)?;
@@ -1301,168 +1414,204 @@ pub fn write_results(dir: &Path, recipes: &[&Path], out: &Path, plots: &Path) ->
                 } else {
                     g.replacen("fam-hgnn", "FAM-HGNN", 1)
                 },
-                seeds_of(g)
+                self.runs_of(g).len()
             )?;
-            for &n in &counts {
-                let c = success(g, n, Mode::Deterministic);
+            for &n in counts {
+                let c = self.success(g, n, Mode::Deterministic);
                 write!(md, " {} |", c.map_or("n/a".into(), |c| c.percent(false)))?;
             }
             writeln!(md)?;
         }
         writeln!(md)?;
+        Ok(())
     }
 
-    // Against the paper's claims, read off the figures above.
-    writeln!(md, "## Against the paper's claims\n")?;
-    writeln!(
-        md,
-        "A method is said to beat another only where the bootstrap 95% intervals of their mean success at 7 \
-         obstacles separate, or where the probability of improvement (the chance that a seed of one beats a seed \
-         of the other, averaged over the obstacle counts both were evaluated at; Agarwal et al. 2021) has a 95% \
-         interval above one half. Otherwise these seeds cannot tell the two apart, and the report says so.\n"
-    )?;
-    for &mode in &modes {
-        writeln!(md, "### {}\n", mode.describe())?;
-        // The paper: FAM-HGNN ahead of every other agent.
-        write_fam_hgnn_claim(&mut md, &groups, &models, &counts, mode)?;
-        // The paper: FAM-HGNN ahead of APF too. APF has no seeds: its one
-        // evaluation's Wilson interval stands against the interval over seeds.
-        if let (Some(fam), Some(apf7)) = (success("fam-hgnn", 7, mode), apf.as_ref().and_then(|a| a.get(&7)))
-        {
-            let apf_text = format!(
-                "APF's {:.0}% [{:.0}, {:.0}]",
-                100.0 * apf7.success,
-                100.0 * apf7.success_ci[0],
-                100.0 * apf7.success_ci[1]
-            );
-            let verdict = if fam.seeds < 2 {
-                "one seed of FAM-HGNN: no claim either way"
-            } else if fam.ci.0 > apf7.success_ci[1] {
-                "FAM-HGNN is ahead of APF, as the paper finds"
-            } else if fam.ci.1 < apf7.success_ci[0] {
-                "**FAM-HGNN is behind APF, unlike the paper**"
-            } else {
-                "these seeds cannot tell FAM-HGNN and APF apart"
-            };
+    /// The paper's claims, each tested on the figures above, in each mode.
+    fn write_claims(&self, md: &mut String, studies: &[Study]) -> anyhow::Result<()> {
+        writeln!(md, "## Against the paper's claims\n")?;
+        writeln!(
+            md,
+            "A method is said to beat another only where the bootstrap 95% intervals of their mean success at 7 \
+             obstacles separate, or where the probability of improvement (the chance that a seed of one beats a seed \
+             of the other, averaged over the obstacle counts both were evaluated at; Agarwal et al. 2021) has a 95% \
+             interval above one half. Otherwise these seeds cannot tell the two apart, and the report says so.\n"
+        )?;
+        for &mode in &self.modes {
+            writeln!(md, "### {}\n", mode.describe())?;
+            // The paper: FAM-HGNN ahead of every other agent.
+            write_fam_hgnn_claim(md, &self.groups, &self.models, &self.counts, mode)?;
+            self.write_apf_claim(md, mode)?;
+            // The paper: FAM helps every backbone.
+            write_fam_claims(md, &self.groups, &self.counts, mode)?;
+            for study in studies {
+                self.write_study_claim(md, study, mode)?;
+            }
+            writeln!(md)?;
+        }
+        writeln!(
+            md,
+            "- With {} evaluation episodes a single run's success rate has a Wilson interval of up to ±{:.0} points \
+             (the per-seed table gives each); the intervals over seeds above are wider, as seeds differ more than \
+             evaluations do.",
+            self.episodes,
+            100.0 * 1.96 * (0.25 / self.episodes.max(1) as f64).sqrt()
+        )?;
+        if self.budget < 300 {
             writeln!(
                 md,
-                "- FAM-HGNN against APF at 7 obstacles: {verdict}; {} against {apf_text}.",
-                fam.percent(false)
+                "- All of this at {} of the paper's 300 iterations: differences this early may not survive full \
+                 training.",
+                self.budget
             )?;
         }
-        // The paper: FAM helps every backbone.
-        write_fam_claims(&mut md, &groups, &counts, mode)?;
-        // The sensitivity studies: each variant against the base FAM-HGNN
-        // runs of the same seeds.
-        for (prefix, base, variants) in &studies {
-            let name = |group: &str| match group.strip_prefix("readout ") {
-                Some(r) => format!("the {r} readout"),
-                None => group.to_string(),
-            };
-            let (base_name, claim, tested) = if *prefix == "readout " {
-                (
-                    "Eq. 19's readout",
-                    "that every other readout does worse than Eq. 19's (Fig. 13)",
-                    "another readout is ahead of Eq. 19's",
-                )
-            } else {
-                (
-                    "heads [64]",
-                    "that FAM-HGNN does best with heads no wider than its 40-wide readout, so wider heads \
-                     ([128], [64, 64]) do worse than [64] (Fig. 12)",
-                    "a wider head size is ahead of [64]",
-                )
-            };
-            let against: Vec<(&String, Comparison)> = variants
-                .iter()
-                .filter_map(|v| Some((*v, compare_runs(base, runs_of(v), &counts, mode)?)))
-                .collect();
-            // The head-size claim is about the heads wider than [64] only.
-            let wider = |v: &str| {
-                runs_of(v)
-                    .first()
-                    .is_some_and(|e| e.info.head_sizes.iter().sum::<usize>() > 64)
-            };
-            let verdicts: Vec<Verdict> = against
-                .iter()
-                .filter(|(v, _)| *prefix == "readout " || wider(v))
-                .map(|(_, c)| c.verdict())
-                .collect();
-            if verdicts.is_empty() {
-                continue;
-            }
+        Ok(())
+    }
+
+    /// The paper: FAM-HGNN ahead of APF too. APF has no seeds: its one
+    /// evaluation's Wilson interval stands against the interval over seeds.
+    fn write_apf_claim(&self, md: &mut String, mode: Mode) -> anyhow::Result<()> {
+        let (Some(fam), Some(apf7)) = (
+            self.success("fam-hgnn", 7, mode),
+            self.apf.as_ref().and_then(|a| a.get(&7)),
+        ) else {
+            return Ok(());
+        };
+        let apf_text = format!(
+            "APF's {:.0}% [{:.0}, {:.0}]",
+            100.0 * apf7.success,
+            100.0 * apf7.success_ci[0],
+            100.0 * apf7.success_ci[1]
+        );
+        let verdict = if fam.seeds < 2 {
+            "one seed of FAM-HGNN: no claim either way"
+        } else if fam.ci.0 > apf7.success_ci[1] {
+            "FAM-HGNN is ahead of APF, as the paper finds"
+        } else if fam.ci.1 < apf7.success_ci[0] {
+            "**FAM-HGNN is behind APF, unlike the paper**"
+        } else {
+            "these seeds cannot tell FAM-HGNN and APF apart"
+        };
+        writeln!(
+            md,
+            "- FAM-HGNN against APF at 7 obstacles: {verdict}; {} against {apf_text}.",
+            fam.percent(false)
+        )?;
+        Ok(())
+    }
+
+    /// A sensitivity study's claim: each variant against the base FAM-HGNN
+    /// runs of the same seeds.
+    fn write_study_claim(&self, md: &mut String, study: &Study, mode: Mode) -> anyhow::Result<()> {
+        let name = |group: &str| match group.strip_prefix("readout ") {
+            Some(r) => format!("the {r} readout"),
+            None => group.to_string(),
+        };
+        let readout = study.prefix == "readout ";
+        let (base_name, claim, tested) = if readout {
+            (
+                "Eq. 19's readout",
+                "that every other readout does worse than Eq. 19's (Fig. 13)",
+                "another readout is ahead of Eq. 19's",
+            )
+        } else {
+            (
+                "heads [64]",
+                "that FAM-HGNN does best with heads no wider than its 40-wide readout, so wider heads \
+                 ([128], [64, 64]) do worse than [64] (Fig. 12)",
+                "a wider head size is ahead of [64]",
+            )
+        };
+        let against: Vec<(&String, Comparison)> = study
+            .variants
+            .iter()
+            .filter_map(|v| {
+                Some((
+                    *v,
+                    compare_runs(&study.base, self.runs_of(v), &self.counts, mode)?,
+                ))
+            })
+            .collect();
+        // The head-size claim is about the heads wider than [64] only.
+        let wider = |v: &str| {
+            self.runs_of(v)
+                .first()
+                .is_some_and(|e| e.info.head_sizes.iter().sum::<usize>() > 64)
+        };
+        let verdicts: Vec<Verdict> = against
+            .iter()
+            .filter(|(v, _)| readout || wider(v))
+            .map(|(_, c)| c.verdict())
+            .collect();
+        if verdicts.is_empty() {
+            return Ok(());
+        }
+        writeln!(
+            md,
+            "- The paper's claim {claim} {}.",
+            claim_status(&verdicts, tested)
+        )?;
+        for (v, c) in &against {
             writeln!(
                 md,
-                "- The paper's claim {claim} {}.",
-                claim_status(&verdicts, tested)
+                "  - {}: {}.",
+                phrase(c.verdict(), base_name, &name(v)),
+                c.describe(base_name, &name(v))
             )?;
-            for (v, c) in &against {
-                writeln!(
-                    md,
-                    "  - {}: {}.",
-                    phrase(c.verdict(), base_name, &name(v)),
-                    c.describe(base_name, &name(v))
-                )?;
-            }
         }
-        writeln!(md)?;
+        Ok(())
     }
-    writeln!(
-        md,
-        "- With {} evaluation episodes a single run's success rate has a Wilson interval of up to ±{:.0} points \
-         (the per-seed table gives each); the intervals over seeds above are wider, as seeds differ more than \
-         evaluations do.",
-        episodes,
-        100.0 * 1.96 * (0.25 / episodes.max(1) as f64).sqrt()
-    )?;
-    if budget < 300 {
+
+    /// The runs the tables above leave out: trained but not evaluated, or
+    /// stopped part-way.
+    fn write_left_out(
+        &self,
+        md: &mut String,
+        unfinished: &[String],
+        in_progress: &[(String, f64)],
+    ) -> anyhow::Result<()> {
+        if !unfinished.is_empty() {
+            writeln!(
+                md,
+                "- Not evaluated yet, left out above: {}.",
+                unfinished.join(", ")
+            )?;
+        }
+        if !in_progress.is_empty() {
+            writeln!(
+                md,
+                "- Stopped part-way, left out above: {}. `scripts/reproduce.sh` resumes each from the state in its \
+                 `unfinished/` folder.",
+                part_way(in_progress, Some(self.budget))
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Every run's wall time, and the study's.
+    fn write_runs(&self, md: &mut String) -> anyhow::Result<()> {
+        writeln!(md, "\n## Runs\n")?;
         writeln!(
             md,
-            "- All of this at {budget} of the paper's 300 iterations: differences this early may not survive full \
-             training."
+            "Wall time of each run's training (`wall_s` of its last row: summed over the sessions of a resumed run, \
+             its waits between them left out). Runs that went in parallel, one per core, include the contention of their neighbours. All \
+             {} runs together trained for {:.1} hours.\n",
+            self.experiments.len(),
+            training_hours(self.experiments)
         )?;
+        writeln!(md, "| run | iterations | transitions | wall time |")?;
+        writeln!(md, "|---|---:|---:|---:|")?;
+        for e in self.experiments {
+            writeln!(
+                md,
+                "| {} | {:.0} | {} | {:.0} s |",
+                e.info.name,
+                e.metrics.last("iteration"),
+                crate::report::benchmarks::thousands(e.metrics.last("transitions")),
+                e.metrics.last("wall_s")
+            )?;
+        }
+        Ok(())
     }
-    if !unfinished.is_empty() {
-        writeln!(
-            md,
-            "- Not evaluated yet, left out above: {}.",
-            unfinished.join(", ")
-        )?;
-    }
-    if !in_progress.is_empty() {
-        writeln!(
-            md,
-            "- Stopped part-way, left out above: {}. `scripts/reproduce.sh` resumes each from the state in its \
-             `unfinished/` folder.",
-            part_way(&in_progress, Some(budget))
-        )?;
-    }
-    for recipe in recipes {
-        write_recipe(&mut md, recipe, &groups, plots, &rel)?;
-    }
-    writeln!(md, "\n## Runs\n")?;
-    writeln!(
-        md,
-        "Wall time of each run's training (`wall_s` of its last row: summed over the sessions of a resumed run, \
-         its waits between them left out). Runs that went in parallel, one per core, include the contention of their neighbours. All \
-         {} runs together trained for {:.1} hours.\n",
-        experiments.len(),
-        training_hours(&experiments)
-    )?;
-    writeln!(md, "| run | iterations | transitions | wall time |")?;
-    writeln!(md, "|---|---:|---:|---:|")?;
-    for e in &experiments {
-        writeln!(
-            md,
-            "| {} | {:.0} | {} | {:.0} s |",
-            e.info.name,
-            e.metrics.last("iteration"),
-            crate::report::benchmarks::thousands(e.metrics.last("transitions")),
-            e.metrics.last("wall_s")
-        )?;
-    }
-    std::fs::write(out, md).with_context(|| format!("cannot write {}", out.display()))?;
-    Ok(())
 }
 
 /// How the APF baseline's episodes end, by obstacle count (`apf.json`, as
