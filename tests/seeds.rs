@@ -171,13 +171,18 @@ fn a_run_stopped_short_is_not_taken_for_a_finished_one() {
     let dir = temp_dir("stopped-short");
     let bin = dir.join("bin");
     std::fs::create_dir_all(&bin).unwrap();
-    // A learner that trains one iteration, as one stopped by a signal after it.
+    // A learner that trains one iteration, as one stopped by a signal after
+    // it; what the scripts ask of a config, the real learner answers.
     let learner = bin.join("learner");
     std::fs::write(
         &learner,
-        "#!/usr/bin/env bash\nwhile [ \"$1\" != --run-dir ]; do shift; done\nmkdir -p \"$2\"\n\
-         printf 'iteration,transitions\\n1,8\\n' > \"$2/metrics.csv\"\n\
-         printf 'iterations = 300\\n' > \"$2/config.toml\"\n",
+        format!(
+            "#!/usr/bin/env bash\n[ \"$1\" = config ] && exec {} \"$@\"\n\
+             while [ $# -gt 0 ] && [ \"$1\" != --run-dir ]; do shift; done\nmkdir -p \"$2\"\n\
+             printf 'iteration,transitions\\n1,8\\n' > \"$2/metrics.csv\"\n\
+             printf '[ppo]\\niterations = 300\\n' > \"$2/config.toml\"\n",
+            bin_dir().join("learner").display()
+        ),
     )
     .unwrap();
     use std::os::unix::fs::PermissionsExt;
