@@ -174,7 +174,10 @@ impl Config {
     /// table such as `ppo`) as TOML text, so that scripts read a recipe's
     /// values, defaults included, from the one place that defines them.
     pub fn value_at(&self, field: &str) -> Result<String, String> {
-        let mut value = toml::Value::try_from(self).expect("a Config always serialises");
+        // Through the written TOML, so that an f32 reads as it is written
+        // (`2.2`), not widened to f64 (`2.200000047683716`).
+        let table: toml::Table = self.to_toml().parse().expect("a Config's TOML parses");
+        let mut value = toml::Value::Table(table);
         for (depth, key) in field.split('.').enumerate() {
             let toml::Value::Table(mut table) = value else {
                 let parent = field.split('.').take(depth).collect::<Vec<_>>().join(".");
@@ -265,6 +268,10 @@ mod tests {
         );
         // Strings without their quotes, a table as TOML.
         assert_eq!(spec.value_at("model.kind").as_deref(), Ok("fam-hgnn"));
+        assert_eq!(
+            spec.value_at("world.map_limit"),
+            Ok(spec.world.map_limit.to_string())
+        );
         let ppo = spec.value_at("ppo").expect("a table");
         assert!(
             ppo.lines()
