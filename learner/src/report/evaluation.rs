@@ -21,11 +21,21 @@ pub struct EvalRow {
     pub mean_return: f64,
 }
 
+/// An `actor eval --json` file, parsed.
+fn read_json(path: &Path) -> anyhow::Result<Value> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{} is no valid JSON", path.display()))
+}
+
+/// The evaluation seed (`actor eval --seed`, which names the scenes) of the
+/// evaluation at `path`; `None` for a file written without one.
+pub fn read_eval_seed(path: &Path) -> anyhow::Result<Option<u64>> {
+    Ok(read_json(path)?["seed"].as_u64())
+}
+
 /// The rows of the evaluation at `path`.
 pub fn read_rows(path: &Path) -> anyhow::Result<Vec<EvalRow>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let v: Value =
-        serde_json::from_str(&text).with_context(|| format!("{} is no valid JSON", path.display()))?;
+    let v = read_json(path)?;
     let rows = v["rows"]
         .as_array()
         .with_context(|| format!("{} has no rows", path.display()))?;

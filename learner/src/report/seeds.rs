@@ -12,13 +12,13 @@
 //! files are merged, so 7 obstacles can have more episodes than the other
 //! counts).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::Context;
 
-use crate::report::evaluation::read_rows;
+use crate::report::evaluation::{read_eval_seed, read_rows};
 use crate::report::results::curves_png;
 use crate::stats::{iqm, mean, mean_ci, median, stratified_bootstrap_ci, BOOTSTRAP_RESAMPLES};
 use crate::train::metrics::MetricsTable;
@@ -37,11 +37,18 @@ struct Seed {
     metrics: MetricsTable,
     /// mode (`mean`, `sample`) -> obstacles -> row.
     eval: BTreeMap<String, BTreeMap<u64, Row>>,
+    /// The evaluation seeds (`actor eval --seed`) of its files: the scenes.
+    scene_seeds: BTreeSet<u64>,
 }
 
-/// The rows of every `eval-<mode>*.json` in `dir`, merged per mode.
-fn read_evaluations(dir: &Path) -> anyhow::Result<BTreeMap<String, BTreeMap<u64, Row>>> {
+/// A seed's evaluations, and the evaluation seeds they were played on.
+type Evaluations = (BTreeMap<String, BTreeMap<u64, Row>>, BTreeSet<u64>);
+
+/// The rows of every `eval-<mode>*.json` in `dir`, merged per mode, and
+/// their evaluation seeds.
+fn read_evaluations(dir: &Path) -> anyhow::Result<Evaluations> {
     let mut eval: BTreeMap<String, BTreeMap<u64, Row>> = BTreeMap::new();
+    let mut scene_seeds = BTreeSet::new();
     for entry in std::fs::read_dir(dir).with_context(|| format!("cannot list {}", dir.display()))? {
         let path = entry?.path();
         let name = path
@@ -51,6 +58,7 @@ fn read_evaluations(dir: &Path) -> anyhow::Result<BTreeMap<String, BTreeMap<u64,
             continue;
         };
         let mode = rest.split('-').next().unwrap_or(rest).to_string();
+        scene_seeds.extend(read_eval_seed(&path)?);
         for r in read_rows(&path)? {
             let row = Row {
                 success: r.success,
@@ -60,7 +68,7 @@ fn read_evaluations(dir: &Path) -> anyhow::Result<BTreeMap<String, BTreeMap<u64,
             eval.entry(mode.clone()).or_default().insert(r.obstacles, row);
         }
     }
-    Ok(eval)
+    Ok((eval, scene_seeds))
 }
 
 /// The seeds of one config, in seed order; the unevaluated ones by name.
@@ -74,7 +82,7 @@ fn read_config(dir: &Path) -> anyhow::Result<(Vec<Seed>, Vec<String>)> {
         let Some(seed) = name.strip_prefix("seed-").and_then(|k| k.parse::<u64>().ok()) else {
             continue;
         };
-        let eval = read_evaluations(&path)?;
+        let (eval, scene_seeds) = read_evaluations(&path)?;
         if !path.join("metrics.csv").exists() || !eval.contains_key("mean") {
             pending.push(name);
             continue;
@@ -83,6 +91,7 @@ fn read_config(dir: &Path) -> anyhow::Result<(Vec<Seed>, Vec<String>)> {
             seed,
             metrics: MetricsTable::read(&path.join("metrics.csv"))?,
             eval,
+            scene_seeds,
         });
     }
     seeds.sort_by_key(|s| s.seed);
@@ -124,19 +133,36 @@ pub fn write_seed_report(dir: &Path, out: &Path, plots: &Path) -> anyhow::Result
         p.strip_prefix(base).unwrap_or(p).display().to_string()
     };
 
+    let evaluated = configs.iter().flat_map(|c| &c.1);
+    let scene_seeds: BTreeSet<u64> = evaluated
+        .clone()
+        .flat_map(|s| s.scene_seeds.iter().copied())
+        .collect();
+    let scenes = match scene_seeds
+        .iter()
+        .map(u64::to_string)
+        .collect::<Vec<_>>()
+        .as_slice()
+    {
+        [] => "evaluation seed unknown".to_string(),
+        [one] => format!("evaluation seed {one}"),
+        many => format!("evaluation seeds {}", many.join(", ")),
+    };
+    let sampled = evaluated.clone().any(|s| s.eval.contains_key("sample"));
     let mut md = String::new();
     writeln!(md, "# Seed studies\n")?;
     writeln!(
         md,
         "Written by `learner seeds-report` from the runs `scripts/seeds.sh` trained in {}. Every seed's \
-         **final** checkpoint is evaluated (none picked), on scenes no training or validation used (evaluation \
-         seed 0), deterministically (the Gaussian's mean) and with sampled actions. Each cell gives the success \
-         rate and its Wilson 95% interval; below the seeds, the median, the mean and the interquartile mean (IQM: \
-         the mean of the middle half of the seeds) over seeds, with bootstrap 95% intervals over seeds.\n",
+         **final** checkpoint is evaluated (none picked), on scenes no training or validation used ({scenes}), \
+         deterministically (the Gaussian's mean){}. Each cell gives the success rate and its Wilson 95% interval; \
+         below the seeds, the median, the mean and the interquartile mean (IQM: the mean of the middle half of the \
+         seeds) over seeds, with bootstrap 95% intervals over seeds.\n",
         match rel(dir).as_str() {
             "" => "this folder (one subfolder a config)".to_string(),
             other => format!("`{other}`"),
-        }
+        },
+        if sampled { " and with sampled actions" } else { "" },
     )?;
     let series: Vec<(String, Vec<&MetricsTable>)> = configs
         .iter()
@@ -297,6 +323,18 @@ mod tests {
     use super::*;
 
     fn seed_dir(dir: &Path, seed: u64, success: &[(u64, f64, u64)], mode: &str, file: &str) {
+        scene_seed_dir(dir, seed, success, mode, file, 0);
+    }
+
+    /// [`seed_dir`] with evaluations played on the scenes of `scenes`.
+    fn scene_seed_dir(
+        dir: &Path,
+        seed: u64,
+        success: &[(u64, f64, u64)],
+        mode: &str,
+        file: &str,
+        scenes: u64,
+    ) {
         let run = dir.join(format!("seed-{seed}"));
         std::fs::create_dir_all(&run).unwrap();
         std::fs::write(
@@ -310,7 +348,7 @@ mod tests {
                 serde_json::json!({"obstacles": n, "success_rate": s, "episodes": e, "mean_return": 1.0, "success_ci": [s - 0.01, s + 0.01]})
             })
             .collect();
-        let v = serde_json::json!({"mode": mode, "rows": rows});
+        let v = serde_json::json!({"mode": mode, "rows": rows, "seed": scenes});
         std::fs::write(run.join(file), v.to_string()).unwrap();
     }
 
@@ -358,10 +396,47 @@ mod tests {
             "| 3 | 90.0% | 35.0% [34.0, 36.0] |",
             "Not evaluated yet, left out above: seed-4.",
             "trained in this folder (one subfolder a config)",
+            "(evaluation seed 0), deterministically (the Gaussian's mean) and with sampled actions.",
         ] {
             assert!(md.contains(needle), "no `{needle}` in:\n{md}");
         }
         assert!(dir.join("seed-curves.png").exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_report_names_the_scenes_and_the_modes_it_read() {
+        let dir = std::env::temp_dir().join(format!("seeds-report-scenes-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        for seed in [0, 1] {
+            scene_seed_dir(
+                &dir.join("a"),
+                seed,
+                &[(7, 0.9, 1000)],
+                "mean",
+                "eval-mean-7.json",
+                2,
+            );
+        }
+        let out = dir.join("README.md");
+        write_seed_report(&dir, &out, &dir).unwrap();
+        let md = std::fs::read_to_string(&out).unwrap();
+        assert!(
+            md.contains("(evaluation seed 2), deterministically (the Gaussian's mean). Each cell"),
+            "{md}"
+        );
+        // Another config on other scenes: both seeds named.
+        scene_seed_dir(
+            &dir.join("b"),
+            0,
+            &[(7, 0.8, 1000)],
+            "mean",
+            "eval-mean-7.json",
+            5,
+        );
+        write_seed_report(&dir, &out, &dir).unwrap();
+        let md = std::fs::read_to_string(&out).unwrap();
+        assert!(md.contains("(evaluation seeds 2, 5)"), "{md}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
