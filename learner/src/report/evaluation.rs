@@ -21,25 +21,27 @@ pub struct EvalRow {
     pub mean_return: f64,
 }
 
-/// An `actor eval --json` file, parsed.
-fn read_json(path: &Path) -> anyhow::Result<Value> {
+/// An evaluation file: its rows, and the evaluation seed (`actor eval
+/// --seed`, which names the scenes) they were played on, `None` for a file
+/// written without one.
+#[derive(Debug, Clone)]
+pub struct Evaluation {
+    /// The evaluation seed.
+    pub seed: Option<u64>,
+    /// One row per obstacle count.
+    pub rows: Vec<EvalRow>,
+}
+
+/// The evaluation at `path`, read and parsed once.
+pub fn read_evaluation(path: &Path) -> anyhow::Result<Evaluation> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{} is no valid JSON", path.display()))
-}
-
-/// The evaluation seed (`actor eval --seed`, which names the scenes) of the
-/// evaluation at `path`; `None` for a file written without one.
-pub fn read_eval_seed(path: &Path) -> anyhow::Result<Option<u64>> {
-    Ok(read_json(path)?["seed"].as_u64())
-}
-
-/// The rows of the evaluation at `path`.
-pub fn read_rows(path: &Path) -> anyhow::Result<Vec<EvalRow>> {
-    let v = read_json(path)?;
+    let v: Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is no valid JSON", path.display()))?;
     let rows = v["rows"]
         .as_array()
         .with_context(|| format!("{} has no rows", path.display()))?;
-    rows.iter()
+    let rows = rows
+        .iter()
         .map(|r| {
             let num = |k: &str| {
                 r[k].as_f64()
@@ -54,7 +56,16 @@ pub fn read_rows(path: &Path) -> anyhow::Result<Vec<EvalRow>> {
                 mean_return: num("mean_return")?,
             })
         })
-        .collect()
+        .collect::<anyhow::Result<_>>()?;
+    Ok(Evaluation {
+        seed: v["seed"].as_u64(),
+        rows,
+    })
+}
+
+/// The rows of the evaluation at `path`.
+pub fn read_rows(path: &Path) -> anyhow::Result<Vec<EvalRow>> {
+    Ok(read_evaluation(path)?.rows)
 }
 
 #[cfg(test)]

@@ -18,7 +18,7 @@ use std::path::Path;
 
 use anyhow::Context;
 
-use crate::report::evaluation::{read_eval_seed, read_rows};
+use crate::report::evaluation::read_evaluation;
 use crate::report::results::curves_png;
 use crate::stats::{iqm, mean, mean_ci, median, stratified_bootstrap_ci, BOOTSTRAP_RESAMPLES};
 use crate::train::metrics::MetricsTable;
@@ -58,8 +58,9 @@ fn read_evaluations(dir: &Path) -> anyhow::Result<Evaluations> {
             continue;
         };
         let mode = rest.split('-').next().unwrap_or(rest).to_string();
-        scene_seeds.extend(read_eval_seed(&path)?);
-        for r in read_rows(&path)? {
+        let evaluation = read_evaluation(&path)?;
+        scene_seeds.extend(evaluation.seed);
+        for r in evaluation.rows {
             let row = Row {
                 success: r.success,
                 ci: r.success_ci,
