@@ -128,5 +128,4 @@ fn a_learner_killed_at_any_write_resumes_to_the_uninterrupted_run() {
         weights(&run) == weights(&straight),
         "the resumed run's final weights differ"
     );
-    std::fs::remove_dir_all(dir).unwrap();
 }

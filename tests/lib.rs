@@ -34,12 +34,40 @@ pub fn run_id(test: &str) -> String {
     format!("e2e-{test}-{}", std::process::id())
 }
 
-/// A fresh temporary folder.
-pub fn temp_dir(test: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("fam-hgnn-{}", run_id(test)));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+/// A test's own temporary folder: removed when the test passes, kept (and its
+/// path printed) when it fails, so that the runs it held can be looked into.
+pub struct Scratch(tempfile::TempDir);
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+
+    fn deref(&self) -> &Path {
+        self.0.path()
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        self.0.path()
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            self.0.disable_cleanup(true);
+            eprintln!("the failed test's files are kept in {}", self.0.path().display());
+        }
+    }
+}
+
+/// A fresh temporary folder named after the test.
+pub fn temp_dir(test: &str) -> Scratch {
+    let dir = tempfile::Builder::new()
+        .prefix(&format!("fam-hgnn-{}-", run_id(test)))
+        .tempdir()
+        .expect("a temporary folder");
+    Scratch(dir)
 }
 
 /// `actor` or `learner` as a command.

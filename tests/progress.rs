@@ -86,7 +86,6 @@ fn launch_shows_a_moving_progress_bar_on_a_terminal() {
     let bar = screen.lines().rfind(|l| l.contains("/200 it")).unwrap();
     assert!(bar.contains("transitions/s"), "{bar}");
     assert!(bar.contains("ETA"), "{bar}");
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 /// The terminal closed under a run (a hang-up: SIGHUP to every process of
@@ -160,7 +159,6 @@ fn closing_the_terminal_stops_the_run_cleanly_and_it_resumes() {
         .collect();
     let expected: Vec<String> = (1..=6).map(|i| i.to_string()).collect();
     assert_eq!(iterations, expected);
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 /// A Ctrl-C or hang-up reaches the learner twice, from the terminal and
@@ -195,7 +193,6 @@ fn a_stop_request_that_arrives_twice_is_one_clean_stop() {
     assert!(status.success(), "{status}: {log}");
     assert!(log.contains("stopped by a signal"), "{log}");
     assert!(metrics(&run_dir).len() < 50, "the run was stopped, not finished");
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
@@ -223,5 +220,4 @@ fn piped_it_prints_log_lines_with_a_dash_before_the_first_episode() {
         .unwrap_or_else(|| panic!("{err}"));
     assert!(line.contains("return -, success -"), "{line}");
     assert!(!err.contains("NaN"), "{err}");
-    std::fs::remove_dir_all(dir).unwrap();
 }

@@ -268,7 +268,6 @@ fn a_remote_actor_behind_a_cut_link_drops_out_and_rejoins() {
     );
     assert_run_gone(&run);
     drop(ns);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -476,7 +475,6 @@ fn only_a_host_with_the_run_s_certificate_joins() {
             .tensors
     };
     assert!(weights(&alone) == weights(&beside), "the final weights differ");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// Plain TCP needs `--insecure` on both sides, and the learner warns.

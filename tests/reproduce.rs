@@ -167,7 +167,6 @@ fn a_run_stopped_part_way_goes_on_from_its_saved_state_on_a_fresh_machine() {
     );
     assert!(done.join("final.safetensors").exists());
     assert!(!saved.exists(), "the saved state goes once the run is finished");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// The budget comes from the recipe as the learner resolves it, so a recipe
@@ -199,5 +198,4 @@ fn a_recipe_the_learner_rejects_stops_the_script_naming_the_field() {
         "the field is not named: {stderr}"
     );
     assert!(!dir.join("runs").exists(), "something was set up for training");
-    std::fs::remove_dir_all(&dir).unwrap();
 }

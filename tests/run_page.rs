@@ -121,5 +121,4 @@ fn the_run_page_opens_in_chromium_with_its_plots_and_episode() {
         count_colour(&shot, [224, 112, 0]) > 50,
         "no attention edges in the screenshot"
     );
-    std::fs::remove_dir_all(dir).unwrap();
 }

@@ -112,7 +112,6 @@ fn a_study_from_a_later_seed_evaluates_an_averaging_run_both_ways() {
     for needle in ["1 seeds (1)", "### the trained weights, deterministic"] {
         assert!(md.contains(needle), "no `{needle}` in:\n{md}");
     }
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 /// Each seed's config gets its seeds and one gradient thread whether the
@@ -159,7 +158,6 @@ fn a_seed_s_keys_are_set_in_any_config() {
         tables.contains("squash = \"tanh\"") && tables.contains("epochs = 3"),
         "{tables}"
     );
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 /// A learner stopped by a signal exits cleanly (status 0) short of its last
@@ -212,5 +210,4 @@ fn a_run_stopped_short_is_not_taken_for_a_finished_one() {
         String::from_utf8_lossy(&run("last_iteration run").stdout).trim(),
         "1"
     );
-    std::fs::remove_dir_all(dir).unwrap();
 }

@@ -118,5 +118,4 @@ fn tensorboards_reader_sees_every_column_of_a_run() {
         text.contains(resolved.trim()),
         "the config text holds the resolved config"
     );
-    std::fs::remove_dir_all(dir).unwrap();
 }

@@ -47,7 +47,8 @@ fn stderr_of(child: Child) -> String {
 
 #[test]
 fn launch_sh_runs_the_smoke_config_with_two_actors() {
-    let run_dir = temp_dir("launch").join("run");
+    let dir = temp_dir("launch");
+    let run_dir = dir.join("run");
     let out = std::process::Command::new("bash")
         .arg(root().join("scripts/launch.sh"))
         .args(["--config", root().join("configs/smoke.toml").to_str().unwrap()])

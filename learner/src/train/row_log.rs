@@ -99,16 +99,19 @@ mod tests {
     use super::*;
     use crate::train::checkpoint::staging;
 
-    fn scratch(name: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("row-log-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        dir.join("rows.csv")
+    /// A rows file in a folder of its own, removed with the returned guard.
+    fn scratch(name: &str) -> (tempfile::TempDir, PathBuf) {
+        let dir = tempfile::Builder::new()
+            .prefix(&format!("row-log-{name}-"))
+            .tempdir()
+            .unwrap();
+        let path = dir.path().join("rows.csv");
+        (dir, path)
     }
 
     #[test]
     fn a_resume_keeps_the_rows_up_to_its_start_and_drops_a_torn_line() {
-        let path = scratch("torn");
+        let (_dir, path) = scratch("torn");
         std::fs::write(&path, "iteration,x\n1,a\n2,b\n3,c\n4,d").unwrap();
         let (mut log, kept) = RowLog::open(&path, "iteration,x", 2).unwrap();
         assert_eq!(kept, ["1,a", "2,b"]);
@@ -122,7 +125,7 @@ mod tests {
 
     #[test]
     fn a_torn_line_within_the_checkpoint_is_dropped_too() {
-        let path = scratch("torn-early");
+        let (_dir, path) = scratch("torn-early");
         std::fs::write(&path, "iteration,x\n1,a\n2,").unwrap();
         let (_, kept) = RowLog::open(&path, "iteration,x", 5).unwrap();
         assert_eq!(kept, ["1,a"]);
@@ -131,7 +134,7 @@ mod tests {
 
     #[test]
     fn a_new_file_gets_its_header_and_another_header_is_refused() {
-        let path = scratch("header");
+        let (_dir, path) = scratch("header");
         let (mut log, kept) = RowLog::open(&path, "iteration,x", 0).unwrap();
         assert!(kept.is_empty());
         log.append("1,a").unwrap();
@@ -142,7 +145,7 @@ mod tests {
 
     #[test]
     fn an_intact_file_is_appended_to_without_a_rewrite() {
-        let path = scratch("intact");
+        let (_dir, path) = scratch("intact");
         std::fs::write(&path, "iteration,x\n1,a\n").unwrap();
         let before = std::fs::metadata(&path).unwrap();
         let (_, kept) = RowLog::open(&path, "iteration,x", 1).unwrap();
