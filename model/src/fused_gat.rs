@@ -387,12 +387,12 @@ unsafe fn weight_gradient_avx2(dw: &mut [L], dz: &[L], x: &[L], n: usize) {
                 }
             }
             for v in 0..n {
-                let d = [
-                    _mm256_loadu_ps(dz[v * hf + r0].as_ptr()),
-                    _mm256_loadu_ps(dz[v * hf + r0 + 1].as_ptr()),
-                ];
-                for b in 0..COLS {
-                    let xb = _mm256_loadu_ps(x[v * inp + i0 + b].as_ptr());
+                // One bounds check a node for each operand, not one a value.
+                let dv: &[L; ROWS] = dz[v * hf + r0..][..ROWS].try_into().expect("ROWS values");
+                let xv: &[L; COLS] = x[v * inp + i0..][..COLS].try_into().expect("COLS values");
+                let d = dv.map(|d| _mm256_loadu_ps(d.as_ptr()));
+                for (b, xb) in xv.iter().enumerate() {
+                    let xb = _mm256_loadu_ps(xb.as_ptr());
                     for (row, &d) in acc.iter_mut().zip(&d) {
                         row[b] = _mm256_add_ps(row[b], _mm256_mul_ps(d, xb));
                     }
@@ -450,12 +450,15 @@ unsafe fn input_gradient_avx2(dx: &mut [L], w: &[f32], dz: &[L], n: usize) {
     let (inp, hf) = (dx.len() / n, dz.len() / n);
     let blocked = inp - inp % COLS;
     for v in 0..n {
+        let dzv = &dz[v * hf..(v + 1) * hf];
         for i0 in (0..blocked).step_by(COLS) {
             let mut acc = [_mm256_setzero_ps(); COLS];
-            for r in 0..hf {
-                let d = _mm256_loadu_ps(dz[v * hf + r].as_ptr());
-                for (b, acc) in acc.iter_mut().enumerate() {
-                    *acc = _mm256_add_ps(*acc, _mm256_mul_ps(_mm256_set1_ps(w[r * inp + i0 + b]), d));
+            for (d, w_row) in dzv.iter().zip(w.chunks_exact(inp)) {
+                let d = _mm256_loadu_ps(d.as_ptr());
+                // One bounds check a row, not one a weight.
+                let w_cols: &[f32; COLS] = w_row[i0..i0 + COLS].try_into().expect("COLS weights");
+                for (acc, &w) in acc.iter_mut().zip(w_cols) {
+                    *acc = _mm256_add_ps(*acc, _mm256_mul_ps(_mm256_set1_ps(w), d));
                 }
             }
             for (b, acc) in acc.iter().enumerate() {

@@ -17,6 +17,8 @@ use wide::f32x8 as V;
 use crate::batch::GraphBatch;
 use crate::config::{Activation, ModelConfig};
 use crate::fam_hgnn::Pass;
+#[cfg(target_arch = "x86_64")]
+use crate::lanes::exp_avx2_many;
 use crate::lanes::{
     add_lanes, exp_lanes, fma_lanes, fma_scalar, lanes, lanes_mut, load_vectors, mul_lanes, store_vectors,
     zip_lanes, Avx2, L, LANES, ZERO,
@@ -265,15 +267,60 @@ fn scores(a: &[f32], z: &[L], d: Dims) -> Vec<L> {
     s
 }
 
-/// The attention of a group: the softmax over the sources `v` of
-/// `LeakyReLU(s_src[v] + s_dst[u])`, for every node `u` and head `k`.
+/// The source's and the destination's scores of a group, `(s_src, s_dst)`;
+/// given `avx2`, both in one pass over `z` in AVX2 intrinsics (each row
+/// loaded once for the two), the same values bit for bit.
 #[inline(always)]
-fn group_attention(z: &[L], a: Vectors, d: Dims) -> GroupAttention {
-    let (s_src, s_dst) = (scores(a.src, z, d), scores(a.dst, z, d));
+fn both_scores(a: Vectors, z: &[L], d: Dims, avx2: Option<Avx2>) -> (Vec<L>, Vec<L>) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2.is_some() {
+        // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
+        return unsafe { both_scores_avx2(a, z, d) };
+    }
+    let _ = avx2;
+    (scores(a.src, z, d), scores(a.dst, z, d))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn both_scores_avx2(a: Vectors, z: &[L], d: Dims) -> (Vec<L>, Vec<L>) {
+    use std::arch::x86_64::*;
+    let (mut src, mut dst) = (vec![ZERO; d.n * d.h], vec![ZERO; d.n * d.h]);
+    for v in 0..d.n {
+        for k in 0..d.h {
+            let head = k * d.f..(k + 1) * d.f;
+            let (a_src, a_dst, row) = (&a.src[head.clone()], &a.dst[head], &z[d.row(v, k)]);
+            let (mut s, mut t) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+            for ((&a_s, &a_d), z) in a_src.iter().zip(a_dst).zip(row) {
+                let z = _mm256_loadu_ps(z.as_ptr());
+                s = _mm256_add_ps(s, _mm256_mul_ps(_mm256_set1_ps(a_s), z));
+                t = _mm256_add_ps(t, _mm256_mul_ps(_mm256_set1_ps(a_d), z));
+            }
+            _mm256_storeu_ps(src[v * d.h + k].as_mut_ptr(), s);
+            _mm256_storeu_ps(dst[v * d.h + k].as_mut_ptr(), t);
+        }
+    }
+    (src, dst)
+}
+
+/// The attention of a group: the softmax over the sources `v` of
+/// `LeakyReLU(s_src[v] + s_dst[u])`, for every node `u` and head `k`. Given
+/// `avx2`, each softmax runs in AVX2 intrinsics, the same values bit for bit.
+#[inline(always)]
+fn group_attention(z: &[L], a: Vectors, d: Dims, avx2: Option<Avx2>) -> GroupAttention {
+    let (s_src, s_dst) = both_scores(a, z, d, avx2);
     let mut e = vec![ZERO; d.n];
     let mut alpha = vec![ZERO; d.n * d.n * d.h];
     for u in 0..d.n {
         for k in 0..d.h {
+            #[cfg(target_arch = "x86_64")]
+            if avx2.is_some() {
+                // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
+                unsafe { softmax_avx2(&mut alpha, &mut e, &s_src, s_dst[u * d.h + k], u, k, d) };
+                continue;
+            }
+            let _ = avx2;
             let mut top = [f32::MIN; LANES];
             for (v, e) in e.iter_mut().enumerate() {
                 *e = leaky(add_lanes(s_src[v * d.h + k], s_dst[u * d.h + k]));
@@ -293,6 +340,53 @@ fn group_attention(z: &[L], a: Vectors, d: Dims) -> GroupAttention {
     }
     GroupAttention { alpha }
 }
+
+/// The softmax of [`group_attention`] for node `u` and head `k`, in AVX2:
+/// the exponentials [`SOFTMAX_SIDE`] at a time (see [`exp_avx2_many`]).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn softmax_avx2(alpha: &mut [L], e: &mut [L], s_src: &[L], s_dst: L, u: usize, k: usize, d: Dims) {
+    use std::arch::x86_64::*;
+    let load = |x: &L| _mm256_loadu_ps(x.as_ptr());
+    let zero = _mm256_setzero_ps();
+    let dst = load(&s_dst);
+    let mut top = _mm256_set1_ps(f32::MIN);
+    for (v, e) in e.iter_mut().enumerate() {
+        let x = _mm256_add_ps(load(&s_src[v * d.h + k]), dst);
+        // LeakyReLU: `x` where it is positive, `0.2 x` elsewhere.
+        let leaky = _mm256_blendv_ps(
+            _mm256_mul_ps(x, _mm256_set1_ps(0.2)),
+            x,
+            _mm256_cmp_ps::<_CMP_GT_OQ>(x, zero),
+        );
+        _mm256_storeu_ps(e.as_mut_ptr(), leaky);
+        // `e > top ? e : top`, as the plain loop's comparison.
+        top = _mm256_max_ps(leaky, top);
+    }
+    let mut total = zero;
+    let blocked = d.n - d.n % SOFTMAX_SIDE;
+    for v0 in (0..blocked).step_by(SOFTMAX_SIDE) {
+        let w = exp_avx2_many::<SOFTMAX_SIDE>(std::array::from_fn(|i| _mm256_sub_ps(load(&e[v0 + i]), top)));
+        for (i, w) in w.into_iter().enumerate() {
+            _mm256_storeu_ps(alpha[d.edge(v0 + i, u, k)].as_mut_ptr(), w);
+            total = _mm256_add_ps(total, w);
+        }
+    }
+    for v in blocked..d.n {
+        let [w] = exp_avx2_many([_mm256_sub_ps(load(&e[v]), top)]);
+        _mm256_storeu_ps(alpha[d.edge(v, u, k)].as_mut_ptr(), w);
+        total = _mm256_add_ps(total, w);
+    }
+    for v in 0..d.n {
+        let a = &mut alpha[d.edge(v, u, k)];
+        _mm256_storeu_ps(a.as_mut_ptr(), _mm256_div_ps(load(a), total));
+    }
+}
+
+/// Exponentials computed side by side in [`softmax_avx2`].
+#[cfg(target_arch = "x86_64")]
+const SOFTMAX_SIDE: usize = 4;
 
 /// Every `step`-th element from `first`: a weight or row of each term of a
 /// weighted sum.
@@ -334,8 +428,9 @@ fn weighted_rows(
     }
 }
 
-/// [`weighted_rows`] in AVX2: four columns of `out` held in registers while
-/// the terms pass, then the columns left one at a time.
+/// [`weighted_rows`] in AVX2: up to [`HELD_COLUMNS`] columns of `out` held
+/// in registers while the terms pass (a row of the paper's widths at once,
+/// where four at a time left the rest one by one), block after block.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
@@ -347,34 +442,64 @@ unsafe fn weighted_rows_avx2(
     rows: Strided,
     count: usize,
 ) {
-    use std::arch::x86_64::*;
-    const COLS: usize = 4;
     let f = out.len();
-    let blocked = f - f % COLS;
-    for j0 in (0..blocked).step_by(COLS) {
-        let mut acc = [_mm256_setzero_ps(); COLS];
-        for (b, acc) in acc.iter_mut().enumerate() {
-            *acc = _mm256_loadu_ps(out[j0 + b].as_ptr());
+    let mut j0 = 0;
+    while j0 < f {
+        let cols = (f - j0).min(HELD_COLUMNS);
+        let out = &mut out[j0..j0 + cols];
+        let rows = Strided {
+            first: rows.first + j0,
+            ..rows
+        };
+        // A block of `cols` columns, a size the compiler knows.
+        macro_rules! block_of {
+            ($($c:literal)*) => {
+                match cols {
+                    $($c => weighted_block::<$c>(out, w, weights, rows_of, rows, count),)*
+                    _ => unreachable!("at most HELD_COLUMNS columns"),
+                }
+            };
         }
-        for t in 0..count {
-            let wt = _mm256_loadu_ps(w[weights.first + t * weights.step].as_ptr());
-            let row = &rows_of[rows.first + t * rows.step + j0..][..COLS];
-            for (acc, x) in acc.iter_mut().zip(row) {
-                *acc = _mm256_add_ps(*acc, _mm256_mul_ps(wt, _mm256_loadu_ps(x.as_ptr())));
-            }
-        }
-        for (b, acc) in acc.iter().enumerate() {
-            _mm256_storeu_ps(out[j0 + b].as_mut_ptr(), *acc);
+        block_of!(1 2 3 4 5 6 7 8 9 10 11 12);
+        j0 += cols;
+    }
+}
+
+/// Columns a block of [`weighted_rows_avx2`] holds in registers: with the
+/// weight and a row's value, fourteen of the sixteen.
+#[cfg(target_arch = "x86_64")]
+const HELD_COLUMNS: usize = 12;
+
+/// [`weighted_rows`] of `C` columns, each column's sum in a register, the
+/// terms in order: one bounds check a term, not one a value.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn weighted_block<const C: usize>(
+    out: &mut [L],
+    w: &[L],
+    weights: Strided,
+    rows_of: &[L],
+    rows: Strided,
+    count: usize,
+) {
+    use std::arch::x86_64::*;
+    let out: &mut [L; C] = out.try_into().expect("C columns");
+    let mut acc = [_mm256_setzero_ps(); C];
+    for (acc, o) in acc.iter_mut().zip(out.iter()) {
+        *acc = _mm256_loadu_ps(o.as_ptr());
+    }
+    for t in 0..count {
+        let wt = _mm256_loadu_ps(w[weights.first + t * weights.step].as_ptr());
+        let row: &[L; C] = rows_of[rows.first + t * rows.step..][..C]
+            .try_into()
+            .expect("C values");
+        for (acc, x) in acc.iter_mut().zip(row) {
+            *acc = _mm256_add_ps(*acc, _mm256_mul_ps(wt, _mm256_loadu_ps(x.as_ptr())));
         }
     }
-    for j in blocked..f {
-        let mut acc = _mm256_loadu_ps(out[j].as_ptr());
-        for t in 0..count {
-            let wt = _mm256_loadu_ps(w[weights.first + t * weights.step].as_ptr());
-            let x = _mm256_loadu_ps(rows_of[rows.first + t * rows.step + j].as_ptr());
-            acc = _mm256_add_ps(acc, _mm256_mul_ps(wt, x));
-        }
-        _mm256_storeu_ps(out[j].as_mut_ptr(), acc);
+    for (o, acc) in out.iter_mut().zip(acc) {
+        _mm256_storeu_ps(o.as_mut_ptr(), acc);
     }
 }
 
@@ -427,14 +552,19 @@ fn row_dots_from(
 unsafe fn row_dots_avx2(out: &mut [L], at: Strided, x: &[L], rows_of: &[L], rows: Strided, count: usize) {
     use std::arch::x86_64::*;
     const SIDE: usize = 4;
+    let f = x.len();
     let blocked = count - count % SIDE;
     for t0 in (0..blocked).step_by(SIDE) {
+        // The block's rows as slices of `f`, checked once each.
+        let mut side: [&[L]; SIDE] = [&[]; SIDE];
+        for (b, r) in side.iter_mut().enumerate() {
+            *r = &rows_of[rows.first + (t0 + b) * rows.step..][..f];
+        }
         let mut acc = [_mm256_setzero_ps(); SIDE];
         for (j, xj) in x.iter().enumerate() {
             let xj = _mm256_loadu_ps(xj.as_ptr());
-            for (b, acc) in acc.iter_mut().enumerate() {
-                let r = _mm256_loadu_ps(rows_of[rows.first + (t0 + b) * rows.step + j].as_ptr());
-                *acc = _mm256_add_ps(*acc, _mm256_mul_ps(xj, r));
+            for (acc, r) in acc.iter_mut().zip(&side) {
+                *acc = _mm256_add_ps(*acc, _mm256_mul_ps(xj, _mm256_loadu_ps(r[j].as_ptr())));
             }
         }
         for (b, acc) in acc.iter().enumerate() {
@@ -470,7 +600,7 @@ impl GatAttention {
     #[inline(always)]
     pub(crate) fn forward_group(&self, z: &[V], a: Vectors, d: Dims) -> (Vec<V>, GroupAttention) {
         let z = lanes(z);
-        let att = group_attention(z, a, d);
+        let att = group_attention(z, a, d, self.avx2);
         let mut mixed = vec![V::ZERO; d.n * d.h * d.f];
         let m = lanes_mut(&mut mixed);
         // `h'_u = sum_v alpha_vu z_v`, the sources in order.
@@ -574,7 +704,7 @@ impl GatAttention {
             }
         }
         // Through the softmax over v and the LeakyReLU, to the two scores.
-        let (s_src, s_dst) = (scores(a.src, z, d), scores(a.dst, z, d));
+        let (s_src, s_dst) = both_scores(a, z, d, self.avx2);
         let mut ds_src = vec![ZERO; d.n * d.h];
         let mut ds_dst = vec![ZERO; d.n * d.h];
         for u in 0..d.n {
@@ -584,14 +714,18 @@ impl GatAttention {
                     let i = d.edge(v, u, k);
                     fma_lanes(&mut dot, &att.alpha[i], &dalpha[i]);
                 }
+                // `u`'s sum in a register: in place, each term waited for
+                // the last one's store.
+                let mut to_dst = ds_dst[u * d.h + k];
                 for v in 0..d.n {
                     let i = d.edge(v, u, k);
                     let slope = leaky_slope(add_lanes(s_src[v * d.h + k], s_dst[u * d.h + k]));
                     let centred = zip_lanes(dalpha[i], dot, |a, b| a - b);
                     let de = mul_lanes(mul_lanes(att.alpha[i], centred), slope);
                     ds_src[v * d.h + k] = add_lanes(ds_src[v * d.h + k], de);
-                    ds_dst[u * d.h + k] = add_lanes(ds_dst[u * d.h + k], de);
+                    to_dst = add_lanes(to_dst, de);
                 }
+                ds_dst[u * d.h + k] = to_dst;
             }
         }
         // Through the scores s = a . z.
@@ -757,7 +891,7 @@ impl CustomOp3 for GatAttention {
             let att = match &cached {
                 Some(c) => &c[group],
                 None => {
-                    computed = group_attention(lanes(&zv), a, d);
+                    computed = group_attention(lanes(&zv), a, d, self.avx2);
                     &computed
                 }
             };
@@ -837,20 +971,24 @@ mod tests {
         let Some(avx2) = Avx2::detect() else {
             return; // the plain loops are the only ones there
         };
-        let (count, f) = (6, 11);
-        let (w, rows_of) = (test_lanes(3 * count + 1, 1.0), test_lanes(2 * f * count, 2.0));
-        let (weights, rows) = (
-            Strided { first: 1, step: 3 },
-            Strided {
-                first: 3,
-                step: 2 * f - 1,
-            },
-        );
-        let mut ours = test_lanes(f, 3.0);
-        let mut plain = ours.clone();
-        weighted_rows(Some(avx2), &mut ours, &w, weights, &rows_of, rows, count);
-        weighted_rows(None, &mut plain, &w, weights, &rows_of, rows, count);
-        assert_eq!(ours, plain);
+        let bits = |x: &[L]| -> Vec<u32> { x.iter().flatten().map(|v| v.to_bits()).collect() };
+        // Widths of one block, of a whole one, and of more than one.
+        for f in [1, 4, 11, 12, 13, 30] {
+            let count = 6;
+            let (w, rows_of) = (test_lanes(3 * count + 1, 1.0), test_lanes(2 * f * count, 2.0));
+            let (weights, rows) = (
+                Strided { first: 1, step: 3 },
+                Strided {
+                    first: 3,
+                    step: 2 * f - 1,
+                },
+            );
+            let mut ours = test_lanes(f, 3.0);
+            let mut plain = ours.clone();
+            weighted_rows(Some(avx2), &mut ours, &w, weights, &rows_of, rows, count);
+            weighted_rows(None, &mut plain, &w, weights, &rows_of, rows, count);
+            assert_eq!(bits(&ours), bits(&plain), "{f} columns");
+        }
 
         // Dots: a count of rows outside the blocks of four.
         let (count, f) = (7, 10);
@@ -865,7 +1003,39 @@ mod tests {
         let (mut ours, mut plain) = (vec![ZERO; 3 * count], vec![ZERO; 3 * count]);
         row_dots(Some(avx2), &mut ours, at, &x, &rows_of, rows, count);
         row_dots(None, &mut plain, at, &x, &rows_of, rows, count);
-        assert_eq!(ours, plain);
+        assert_eq!(bits(&ours), bits(&plain));
+    }
+
+    /// The softmax in intrinsics, side by side, for node counts inside and
+    /// outside its blocks, on scores wide enough that some weights underflow
+    /// to subnormals and zero.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_attention_softmax_in_intrinsics_is_the_plain_one_bit_for_bit() {
+        let Some(avx2) = Avx2::detect() else {
+            return; // the plain loops are the only ones there
+        };
+        let mut smallest = f32::MAX;
+        for n in [1, 2, 3, 4, 5, 8, 9, 15] {
+            let d = Dims { n, h: 3, f: 5 };
+            let z: Vec<L> = test_lanes(n * d.h * d.f, n as f32)
+                .into_iter()
+                .enumerate()
+                .map(|(j, x)| x.map(|x| x * (1 + j % 7) as f32 * 30.0))
+                .collect();
+            let (src, dst) = (values(d.h * d.f, 1), values(d.h * d.f, 2));
+            let a = Vectors { src: &src, dst: &dst };
+            let ours = group_attention(&z, a, d, Some(avx2)).alpha;
+            let plain = group_attention(&z, a, d, None).alpha;
+            let bits = |x: &[L]| -> Vec<u32> { x.iter().flatten().map(|v| v.to_bits()).collect() };
+            assert_eq!(bits(&ours), bits(&plain), "{n} nodes");
+            let (ours, plain) = (both_scores(a, &z, d, Some(avx2)), both_scores(a, &z, d, None));
+            assert_eq!(bits(&ours.0), bits(&plain.0), "{n} nodes' source scores");
+            assert_eq!(bits(&ours.1), bits(&plain.1), "{n} nodes' destination scores");
+            let ours = group_attention(&z, a, d, Some(avx2)).alpha;
+            smallest = ours.iter().flatten().fold(smallest, |m, &w| m.min(w));
+        }
+        assert_eq!(smallest, 0.0, "no weight underflowed");
     }
 
     /// Values and all three gradients equal the op-by-op network's, with

@@ -96,40 +96,70 @@ pub fn exp_lanes(x: L) -> L {
 #[inline]
 unsafe fn exp_avx2(x: L) -> L {
     use std::arch::x86_64::*;
-    let c = |v: f32| _mm256_set1_ps(v);
-    let (mul, add, sub) = (_mm256_mul_ps, _mm256_add_ps, _mm256_sub_ps);
-    let xv = _mm256_loadu_ps(x.as_ptr());
-    let r = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(mul(
-        xv,
-        c(std::f32::consts::LOG2_E),
-    ));
-    let big = _mm256_cmp_ps::<_CMP_GT_OQ>(r, c(127.0));
-    let r_safe = _mm256_blendv_ps(r, c(127.0), big);
-    let scale = pow2n_avx2(_mm256_and_ps(sub(r, c(127.0)), big));
-    let y = sub(xv, mul(r, c(0.693_359_4)));
-    let y = sub(y, mul(r, c(-2.121_944_4e-4)));
-    let (y2, p) = (
-        mul(y, y),
-        [
-            1.0 / 2.0,
-            1.0 / 6.0,
-            1.0 / 24.0,
-            1.0 / 120.0,
-            1.0 / 720.0,
-            1.0 / 5040.0,
-        ],
-    );
-    let y4 = mul(y2, y2);
-    let low = add(mul(c(p[1]), y), c(p[0]));
-    let high = add(mul(add(mul(c(p[5]), y), c(p[4])), y4), low);
-    let poly = add(mul(add(mul(c(p[3]), y), c(p[2])), y2), high);
-    let z = add(mul(poly, y2), y);
-    let e = mul(mul(add(z, c(1.0)), scale), pow2n_avx2(r_safe));
-    let e = _mm256_blendv_ps(e, c(f32::INFINITY), _mm256_cmp_ps::<_CMP_GT_OQ>(xv, c(88.723)));
-    let e = _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(xv, c(-103.63)), e);
+    let [e] = exp_avx2_many([_mm256_loadu_ps(x.as_ptr())]);
     let mut out = ZERO;
     _mm256_storeu_ps(out.as_mut_ptr(), e);
     out
+}
+
+/// [`exp_avx2`] of `N` vectors at once, step by step side by side: one
+/// exponential is a long chain of dependent operations, and `N` independent
+/// chains keep the core busy where one leaves it waiting (the softmax's
+/// exponentials were its forward pass's largest part). Each value is that
+/// of [`exp_avx2`] bit for bit: the same operations on each.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(crate) unsafe fn exp_avx2_many<const N: usize>(
+    xv: [std::arch::x86_64::__m256; N],
+) -> [std::arch::x86_64::__m256; N] {
+    use std::arch::x86_64::*;
+    let c = |v: f32| _mm256_set1_ps(v);
+    let (mul, add, sub) = (_mm256_mul_ps, _mm256_add_ps, _mm256_sub_ps);
+    // One step for each of the `N` values, in a loop the compiler unrolls.
+    macro_rules! each {
+        (|$i:ident| $step:expr) => {{
+            let mut out = [_mm256_setzero_ps(); N];
+            for $i in 0..N {
+                out[$i] = $step;
+            }
+            out
+        }};
+    }
+    let r = each!(|i| {
+        _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(mul(
+            xv[i],
+            c(std::f32::consts::LOG2_E),
+        ))
+    });
+    let big = each!(|i| _mm256_cmp_ps::<_CMP_GT_OQ>(r[i], c(127.0)));
+    let r_safe = each!(|i| _mm256_blendv_ps(r[i], c(127.0), big[i]));
+    let scale = each!(|i| pow2n_avx2(_mm256_and_ps(sub(r[i], c(127.0)), big[i])));
+    let y = each!(|i| sub(xv[i], mul(r[i], c(0.693_359_4))));
+    let y = each!(|i| sub(y[i], mul(r[i], c(-2.121_944_4e-4))));
+    let p = [
+        1.0 / 2.0,
+        1.0 / 6.0,
+        1.0 / 24.0,
+        1.0 / 120.0,
+        1.0 / 720.0,
+        1.0 / 5040.0,
+    ];
+    let y2 = each!(|i| mul(y[i], y[i]));
+    let y4 = each!(|i| mul(y2[i], y2[i]));
+    let low = each!(|i| add(mul(c(p[1]), y[i]), c(p[0])));
+    let high = each!(|i| add(mul(add(mul(c(p[5]), y[i]), c(p[4])), y4[i]), low[i]));
+    let poly = each!(|i| add(mul(add(mul(c(p[3]), y[i]), c(p[2])), y2[i]), high[i]));
+    let z = each!(|i| add(mul(poly[i], y2[i]), y[i]));
+    let e = each!(|i| mul(mul(add(z[i], c(1.0)), scale[i]), pow2n_avx2(r_safe[i])));
+    each!(|i| {
+        let e = _mm256_blendv_ps(
+            e[i],
+            c(f32::INFINITY),
+            _mm256_cmp_ps::<_CMP_GT_OQ>(xv[i], c(88.723)),
+        );
+        _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(xv[i], c(-103.63)), e)
+    })
 }
 
 /// `2^a` for whole `a`, in AVX2 (see [`exp_avx2`]).
