@@ -128,34 +128,25 @@ impl FusedGat {
         self.layers.last().map_or(NODE_FEATURES, |l| l.out)
     }
 
-    /// The activation of one value: ReLU as `x > 0 ? x : 0`, which is what
-    /// `maxps(x, 0)` gives for every input, NaN and -0 included.
+    /// `f(x + b)` for every value `x` of `merged` (rows of `width`, the bias
+    /// `b` a column's), where `f` is the activation.
     #[inline(always)]
-    fn activate(&self, x: f32) -> f32 {
+    fn bias_and_activation(&self, merged: &mut [V], bias: &[f32], width: usize) {
+        // The activation chosen outside the loop, so that the loop is one
+        // function's and vectorises (matched per value, it ran scalar).
         match self.activation {
-            Activation::Relu => {
-                if x > 0.0 {
-                    x
-                } else {
-                    0.0
-                }
-            }
-            Activation::Tanh => crate::ops::tanh_approx(x),
+            Activation::Relu => bias_then(merged, bias, width, relu),
+            Activation::Tanh => bias_then(merged, bias, width, crate::ops::tanh_approx),
         }
     }
 
-    /// The gradient `d` through the activation whose output was `y`.
+    /// The gradient `d` through the activation whose output was `y`, in
+    /// place.
     #[inline(always)]
-    fn activate_back(&self, d: f32, y: f32) -> f32 {
+    fn activation_back(&self, d: &mut [V], y: &[V]) {
         match self.activation {
-            Activation::Relu => {
-                if y > 0.0 {
-                    d
-                } else {
-                    0.0
-                }
-            }
-            Activation::Tanh => d * (1.0 - y * y),
+            Activation::Relu => back_through(d, y, |d, y| if y > 0.0 { d } else { 0.0 }),
+            Activation::Tanh => back_through(d, y, |d, y| d * (1.0 - y * y)),
         }
     }
 
@@ -240,17 +231,7 @@ impl FusedGat {
                 GatAttention::with(shape.concat, avx2).forward_group(&z, shape.vectors(p), shape.dims(n));
             let width = shape.width();
             let bias = &p[shape.bias()..shape.bias() + width];
-            // On plain lane arrays: in `wide`'s two-half vectors this loop
-            // stored each half apart and loaded them back as one, a stall.
-            for row in lanes_mut(&mut merged).chunks_exact_mut(width) {
-                for (y, &bj) in row.iter_mut().zip(bias) {
-                    let mut t = *y;
-                    for x in &mut t {
-                        *x = self.activate(*x + bj);
-                    }
-                    *y = t;
-                }
-            }
+            self.bias_and_activation(&mut merged, bias, width);
             zs.push(z);
             attention.push(att);
             h.push(merged);
@@ -285,14 +266,7 @@ impl FusedGat {
         for (li, shape) in self.layers.iter().enumerate().rev() {
             let (inp, hf, width) = (shape.inp, shape.hf(), shape.width());
             let (x, y) = (&g.h[li], &g.h[li + 1]);
-            // Through the activation.
-            for (d, y) in lanes_mut(&mut dh).iter_mut().zip(lanes(y)) {
-                let mut t = *d;
-                for (dl, &yl) in t.iter_mut().zip(y) {
-                    *dl = self.activate_back(*dl, yl);
-                }
-                *d = t;
-            }
+            self.activation_back(&mut dh, y);
             for row in dh.chunks_exact(width) {
                 for (db, &d) in dp[shape.bias()..shape.bias() + width].iter_mut().zip(row) {
                     *db += d;
@@ -467,6 +441,45 @@ unsafe fn input_gradient_avx2(dx: &mut [L], w: &[f32], dz: &[L], n: usize) {
         }
     }
     input_gradient_from(dx, w, dz, n, blocked);
+}
+
+/// ReLU as `x > 0 ? x : 0`, which is what `maxps(x, 0)` gives for every
+/// input, NaN and -0 included.
+#[inline(always)]
+fn relu(x: f32) -> f32 {
+    if x > 0.0 {
+        x
+    } else {
+        0.0
+    }
+}
+
+/// `x = f(x + b)` over rows of `width` values, `b` the column's bias. On
+/// plain lane arrays: in `wide`'s two-half vectors this loop stored each
+/// half apart and loaded them back as one, a stall.
+#[inline(always)]
+fn bias_then(merged: &mut [V], bias: &[f32], width: usize, f: impl Fn(f32) -> f32) {
+    for row in lanes_mut(merged).chunks_exact_mut(width) {
+        for (y, &bj) in row.iter_mut().zip(bias) {
+            let mut t = *y;
+            for x in &mut t {
+                *x = f(*x + bj);
+            }
+            *y = t;
+        }
+    }
+}
+
+/// `d = back(d, y)` value by value, on plain lane arrays.
+#[inline(always)]
+fn back_through(d: &mut [V], y: &[V], back: impl Fn(f32, f32) -> f32) {
+    for (d, y) in lanes_mut(d).iter_mut().zip(lanes(y)) {
+        let mut t = *d;
+        for (dl, &yl) in t.iter_mut().zip(y) {
+            *dl = back(*dl, yl);
+        }
+        *d = t;
+    }
 }
 
 impl GroupedNetwork for FusedGat {
