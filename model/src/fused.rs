@@ -237,6 +237,34 @@ fn linear_back_dyn(
 /// (one alone is a chain of dependent adds).
 #[inline(always)]
 pub(crate) fn weighted_rows_acc(dst: &mut [L], x: &[L], rows: impl Iterator<Item = (usize, L)> + Clone) {
+    // The paper's widths (6, 10, 8) all at once: every sum held while the
+    // rows pass once, where blocks of four went over them three or four
+    // times (the iterator's filter and lookups each time).
+    match dst.len() {
+        6 => weighted_rows_all::<6>(dst, x, rows),
+        8 => weighted_rows_all::<8>(dst, x, rows),
+        10 => weighted_rows_all::<10>(dst, x, rows),
+        _ => weighted_rows_blocks(dst, x, rows),
+    }
+}
+
+/// [`weighted_rows_acc`] of `W` values, one pass over the rows.
+#[inline(always)]
+fn weighted_rows_all<const W: usize>(dst: &mut [L], x: &[L], rows: impl Iterator<Item = (usize, L)>) {
+    let dst: &mut [L; W] = dst.try_into().expect("W values");
+    let mut acc = *dst;
+    for (v, w) in rows {
+        let src: &[L; W] = x[v * W..(v + 1) * W].try_into().expect("a row of W");
+        for (a, s) in acc.iter_mut().zip(src) {
+            fma_lanes(a, &w, s);
+        }
+    }
+    *dst = acc;
+}
+
+/// [`weighted_rows_acc`] of any width, four values at a time.
+#[inline(always)]
+fn weighted_rows_blocks(dst: &mut [L], x: &[L], rows: impl Iterator<Item = (usize, L)> + Clone) {
     let width = dst.len();
     let mut blocks = dst.chunks_exact_mut(4);
     let mut k = 0;
@@ -754,5 +782,32 @@ impl GroupedNetwork for FusedGnn {
 
     fn group_backward(&self, p: &[f32], g: &Group, dout: &[L], dp: &mut [V], scratch: &mut BackScratch) {
         self.backward_group_fast(p, g, dout, lanes_mut(dp), scratch)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each width's one-pass sums are the blocks' bit for bit, onto values
+    /// already there, with rows skipped as the aggregation skips a node.
+    #[test]
+    fn the_one_pass_weighted_rows_are_the_blocked_ones_bit_for_bit() {
+        let lanes_of = |len: usize, salt: f32| -> Vec<L> {
+            (0..len)
+                .map(|j| std::array::from_fn(|l| ((j * LANES + l) as f32 * 0.53 + salt).sin()))
+                .collect()
+        };
+        for width in [6, 8, 10] {
+            let n = 9;
+            let (x, y) = (lanes_of(n * width, 1.0), lanes_of(n, 2.0));
+            let rows = (0..n).filter(|&v| v != 4).map(|v| (v, y[v]));
+            let mut one_pass = lanes_of(width, 3.0);
+            let mut blocked = one_pass.clone();
+            weighted_rows_acc(&mut one_pass, &x, rows.clone());
+            weighted_rows_blocks(&mut blocked, &x, rows);
+            let bits = |v: &[L]| -> Vec<u32> { v.iter().flatten().map(|x| x.to_bits()).collect() };
+            assert_eq!(bits(&one_pass), bits(&blocked), "width {width}");
+        }
     }
 }
