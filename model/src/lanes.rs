@@ -105,8 +105,8 @@ unsafe fn exp_avx2(x: L) -> L {
 /// [`exp_avx2`] of `N` vectors at once, step by step side by side: one
 /// exponential is a long chain of dependent operations, and `N` independent
 /// chains keep the core busy where one leaves it waiting (the softmax's
-/// exponentials were its forward pass's largest part). Each value is that
-/// of [`exp_avx2`] bit for bit: the same operations on each.
+/// exponentials were its forward pass's largest part). `exp_avx2` is its
+/// one-vector case, so every value gets `wide`'s operations whatever `N`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
