@@ -39,11 +39,12 @@ cores="$(nproc)"
 
 if [ "$quick" = 1 ]; then
   mode=quick env_seconds=0.5 env_reps=1 update_reps=1 update_inner=10
-  collect_actors="1,2" collect_envs="1,4" collect_steps=512 collect_iters=2 e2e_iters=1
+  collect_actors="1,2" collect_envs="1,4" collect_steps=512 collect_iters=2 e2e_iters=1 probe_reps=3
 else
   mode=full env_seconds=3 env_reps=3 update_reps=3 update_inner=20
   collect_actors="$(seq -s, 1 $((2 * cores)))" collect_envs="1,4,16" collect_steps=2048 collect_iters=3
   e2e_iters=300   # the whole paper run
+  probe_reps=20
 fi
 
 work="$(mktemp -d "${TMPDIR:-/tmp}/fam-hgnn-bench.XXXXXX")"
@@ -51,7 +52,16 @@ trap 'rm -rf "$work"' EXIT
 say() { echo "bench.sh: $*" >&2; }
 record() { printf '%s\t%s\n' "$1" "$2" >> "$work/commands.tsv"; }
 record mode "$mode"
+# The host's speed: the same one-thread step before each stage and at the
+# end. A shared VM's speed drifts within minutes, so the report shows at
+# what speed each section was measured.
+probe() {
+  printf '{"before": "%s", "step": %s}\n' "$1" \
+    "$("$bin/learner" bench-update --threads 1 --reps "$probe_reps" --json)" >> "$work/probes.jsonl"
+}
+record probe "learner bench-update --threads 1 --reps $probe_reps --json (before each section and at the end)"
 
+probe "1. the world"
 say "[1/5] the world, 3, 7 and 13 obstacles ($env_reps x ${env_seconds}s each)"
 record env "actor bench-env --obstacles K --seconds $env_seconds --json (K = 3, 7, 13; $env_reps runs each)"
 for k in 3 7 13; do
@@ -60,6 +70,7 @@ for k in 3 7 13; do
   done
 done
 
+probe "2. transport"
 say "[2/5] transport latency, iceoryx2 and a Unix socket (10,000 messages each)"
 record transport "learner bench-transport --messages 10000 --actors $cores --json"
 "$bin/learner" bench-transport --messages 10000 --actors "$cores" --json > "$work/transport.json"
@@ -83,6 +94,7 @@ if ! "$bin/learner" bench-zenoh --tls --messages "$zenoh_messages" --stream "$ze
   say "no Zenoh TLS measurement"; rm -f "$work/zenoh-tls.json"
 fi
 
+probe "3. collection"
 say "[3/5] collection throughput, actors $collect_actors x environments $collect_envs"
 record collect "learner bench-collect --actors $collect_actors --envs $collect_envs --steps $collect_steps --iterations $collect_iters --json"
 "$bin/learner" bench-collect --actors "$collect_actors" --envs "$collect_envs" --steps "$collect_steps" \
@@ -107,6 +119,7 @@ if ! "$torch_python" -c 'import torch' 2> /dev/null; then
 fi
 [ -f "$work/torch-skipped.txt" ] && say "the PyTorch step is skipped: $(cat "$work/torch-skipped.txt")"
 
+probe "4. the learner"
 say "[4/5] the PPO minibatch step, on one thread and on $cores, ours and PyTorch's ($update_reps interleaved runs each)"
 record update "learner bench-update --threads T --reps $update_inner --json (T = 1, $cores; $update_reps interleaved runs)"
 record torch "python bench/torch_step.py --threads T --reps $update_inner (T = 1, $cores)"
@@ -122,6 +135,7 @@ for ((r = 0; r < update_reps; r++)); do
     fi
   done
 done
+probe "4. every model's step"
 # Every model's step, the paper's baselines beside FAM-HGNN, runs interleaved.
 models="fam-hgnn hgnn rgcn fam-rgcn gcn fam-gcn gat mlp"
 record update_models "learner bench-update --model M --threads 1 --reps $update_inner --json (M = ${models// /, }; $update_reps interleaved runs)"
@@ -131,6 +145,7 @@ for ((r = 0; r < update_reps; r++)); do
   done
 done
 
+probe "5. end to end"
 say "[5/5] end to end: scripts/launch.sh, configs/paper.toml, $e2e_iters iterations, $cores actors"
 record e2e "scripts/launch.sh --config configs/paper.toml --actors $cores --stop-after $e2e_iters"
 start="$(date +%s.%N)"
@@ -140,6 +155,8 @@ FAM_HGNN_BIN="$bin" "$root/scripts/launch.sh" --config "$root/configs/paper.toml
 end="$(date +%s.%N)"
 awk -v a="$start" -v b="$end" -v n="$cores" -v k="$e2e_iters" \
   'BEGIN { printf "{\"seconds\": %.3f, \"actors\": %d, \"iterations\": %d}\n", b - a, n, k }' > "$work/e2e.json"
+
+probe "the end"
 
 "$bin/learner" bench-report --dir "$work" --out "$out" --plots "$plots" --notes "$root/bench/tried.md"
 say "wrote $out and $plots/"

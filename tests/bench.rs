@@ -106,6 +106,8 @@ fn bench_sh_quick_writes_a_complete_report_with_its_plots() {
     assert!(status.success());
     let md = std::fs::read_to_string(&out).unwrap();
     for section in [
+        "## The host's speed during this run",
+        "| (the end of the run) | ",
         "## 1. The world",
         "## 2. Transport latency",
         "## 3. Collection throughput",

@@ -6,8 +6,10 @@
 //! `mode`), `env.jsonl` (`actor bench-env --json`, one line per run),
 //! `update.jsonl` (`learner bench-update --json`), `transport.json`,
 //! `collect.json`, `torch.jsonl` (`bench/torch_step.py`, or
-//! `torch-skipped.txt` saying why not) and `e2e/` (a `scripts/launch.sh` run
-//! directory, with `e2e.json`: its wall seconds and actor count).
+//! `torch-skipped.txt` saying why not), `e2e/` (a `scripts/launch.sh` run
+//! directory, with `e2e.json`: its wall seconds and actor count) and
+//! `probes.jsonl` (`{"before": section, "step": bench-update's JSON}`, the
+//! same step before each section: how fast the host ran at the time).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -55,6 +57,8 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
             "**This is a quick run**: short measurements, for checking the script, not for quoting.\n"
         )?;
     }
+
+    host_speed(&mut md, dir, &cmd("probe"))?;
 
     // 1. The world.
     writeln!(md, "## 1. The world, one core\n\nCommand: `{}`\n", cmd("env"))?;
@@ -628,6 +632,59 @@ fn plot_scaling(out: &Path, curves: &BTreeMap<u64, Vec<(f64, f64)>>) -> anyhow::
 /// The same minibatch step in PyTorch (`bench/torch_step.py`, runs
 /// interleaved with ours: `torch.jsonl` and `update-threads.jsonl`), as a
 /// ratio per thread count; or why it was skipped (`torch-skipped.txt`).
+/// The host-speed probes as a table: the same one-thread step before each
+/// section and at the end. A shared VM runs the same code up to twice as
+/// slow from one quarter of an hour to the next, so figures from different
+/// sections compare only through these; none where the folder has no probes.
+fn host_speed(md: &mut String, dir: &Path, command: &str) -> anyhow::Result<()> {
+    let Ok(probes) = read_jsonl(&dir.join("probes.jsonl")) else {
+        return Ok(());
+    };
+    let steps: Vec<(String, f64)> = probes
+        .iter()
+        .map(|p| -> anyhow::Result<(String, f64)> {
+            let when = p["before"].as_str().context("a probe without `before`")?;
+            Ok((when.to_string(), num(&p["step"], "update_ms")?))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let Some(&(_, first)) = steps.first() else {
+        return Ok(());
+    };
+    writeln!(
+        md,
+        "## The host's speed during this run
+
+Command: `{command}`: the same one-thread minibatch step \
+         (section 4) measured between the sections.\n\n| measured before | step | against the first |\n|---|---:|---:|"
+    )?;
+    for (when, ms) in &steps {
+        let when = if when == "the end" {
+            "(the end of the run)"
+        } else {
+            when
+        };
+        writeln!(md, "| {when} | {ms:.2} ms | {:.2}x |", ms / first)?;
+    }
+    let fastest = steps.iter().map(|s| s.1).fold(f64::INFINITY, f64::min);
+    let slowest = steps.iter().map(|s| s.1).fold(0.0, f64::max);
+    let spread = slowest / fastest;
+    if spread < 1.15 {
+        writeln!(
+            md,
+            "\nThe host kept its speed through the run (within {:.0}%): its sections compare as they stand.\n",
+            100.0 * (spread - 1.0)
+        )?;
+    } else {
+        writeln!(
+            md,
+            "\n**The host's speed changed during the run**: the same step took {spread:.2}x as long at the \
+             slowest probe as at the fastest. Compare figures of different sections through these probes, not \
+             as they stand; within one table the runs are interleaved, so its ratios hold.\n"
+        )?;
+    }
+    Ok(())
+}
+
 fn torch_comparison(md: &mut String, dir: &Path, command: &str, ours_one_thread: f64) -> anyhow::Result<()> {
     if let Ok(why) = std::fs::read_to_string(dir.join("torch-skipped.txt")) {
         writeln!(md, "The same step in PyTorch: skipped ({}).\n", why.trim())?;
@@ -733,5 +790,41 @@ mod tests {
             "The same step in PyTorch: skipped (no python3 on this machine).\n\n"
         );
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_host_speed_table_says_whether_the_sections_compare_as_they_stand() {
+        let dir = tempfile::tempdir().unwrap();
+        let probe = |before: &str, ms: f64| {
+            format!("{{\"before\": \"{before}\", \"step\": {{\"update_ms\": {ms}}}}}\n")
+        };
+        let mut md = String::new();
+        host_speed(&mut md, dir.path(), "bench-update").unwrap();
+        assert_eq!(md, "", "no probes, no section");
+
+        std::fs::write(
+            dir.path().join("probes.jsonl"),
+            [
+                probe("1. the world", 5.0),
+                probe("5. end to end", 5.2),
+                probe("the end", 5.1),
+            ]
+            .concat(),
+        )
+        .unwrap();
+        host_speed(&mut md, dir.path(), "bench-update").unwrap();
+        assert!(md.contains("| 1. the world | 5.00 ms | 1.00x |"), "{md}");
+        assert!(md.contains("| (the end of the run) | 5.10 ms | 1.02x |"), "{md}");
+        assert!(md.contains("kept its speed through the run (within 4%)"), "{md}");
+
+        std::fs::write(
+            dir.path().join("probes.jsonl"),
+            [probe("1. the world", 5.0), probe("4. the learner", 9.0)].concat(),
+        )
+        .unwrap();
+        let mut md = String::new();
+        host_speed(&mut md, dir.path(), "bench-update").unwrap();
+        assert!(md.contains("| 4. the learner | 9.00 ms | 1.80x |"), "{md}");
+        assert!(md.contains("took 1.80x as long at the slowest probe"), "{md}");
     }
 }
