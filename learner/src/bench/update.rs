@@ -10,6 +10,9 @@ use actor::world::World;
 use model::config::Config;
 use model::config::PpoConfig;
 use model::{ActorCritic, GraphBatch};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
 use serde::Serialize;
 use shm_types::NODE_FEATURES;
 
@@ -24,7 +27,8 @@ pub struct UpdateBench {
     /// One PPO minibatch step (`ppo::minibatch_step` and the minibatch's
     /// assembly): forward, loss, backward, clip, Adam; ms, the median.
     pub update_ms: f64,
-    /// Of a step, on average: assembling the minibatch from the rollout buffer, ms.
+    /// Of a step, on average: assembling the minibatch from random rows of
+    /// an iteration's rollout buffer, ms.
     pub batch_ms: f64,
     /// The forward pass and the loss, ms.
     pub forward_ms: f64,
@@ -77,13 +81,30 @@ pub fn sample_graphs(config: &Config, count: usize) -> anyhow::Result<(Vec<f32>,
     Ok((nodes, att, n))
 }
 
-/// Measures `reps` minibatch steps and forward passes.
+/// Measures `reps` minibatch steps and forward passes. The rollout buffer
+/// has an iteration's transitions (`ppo.n_envs * ppo.n_steps`, the sampled
+/// graphs repeated) and each minibatch is the next slice of a shuffled
+/// order, as in training: gathering random rows from tens of megabytes
+/// misses the caches, where a minibatch's own rows in order would not.
 pub fn bench_update(config: &Config, minibatch: usize, reps: usize) -> anyhow::Result<UpdateBench> {
     let model = ActorCritic::new(&config.model)?;
     let (nodes, att, n) = sample_graphs(config, minibatch)?;
-    let mut buffer = RolloutBuffer::new(1, minibatch, n);
-    buffer.nodes.copy_from_slice(&nodes);
-    buffer.attention.copy_from_slice(&att);
+    let transitions = (config.ppo.n_envs * config.ppo.n_steps).max(minibatch);
+    let mut buffer = RolloutBuffer::new(1, transitions, n);
+    for (dst, src) in buffer
+        .nodes
+        .chunks_mut(nodes.len())
+        .zip(std::iter::repeat(&nodes))
+    {
+        dst.copy_from_slice(&src[..dst.len()]);
+    }
+    for (dst, src) in buffer
+        .attention
+        .chunks_mut(att.len())
+        .zip(std::iter::repeat(&att))
+    {
+        dst.copy_from_slice(&src[..dst.len()]);
+    }
     for (i, action) in buffer.actions.iter_mut().enumerate() {
         *action = [
             ((2 * i) % 13) as f32 / 6.0 - 1.0,
@@ -91,9 +112,12 @@ pub fn bench_update(config: &Config, minibatch: usize, reps: usize) -> anyhow::R
         ];
     }
     buffer.log_probs.fill(-2.0);
-    let advantages: Vec<f32> = (0..minibatch).map(|i| ((i % 7) as f32 - 3.0) / 2.0).collect();
-    let returns: Vec<f32> = (0..minibatch).map(|i| (i % 11) as f32).collect();
-    let indices: Vec<usize> = (0..minibatch).collect();
+    let advantages: Vec<f32> = (0..transitions).map(|i| ((i % 7) as f32 - 3.0) / 2.0).collect();
+    let returns: Vec<f32> = (0..transitions).map(|i| (i % 11) as f32).collect();
+    let mut order: Vec<usize> = (0..transitions).collect();
+    let mut rng = Pcg64Mcg::seed_from_u64(0);
+    order.shuffle(&mut rng);
+    let mut minibatches = order.chunks_exact(minibatch).cycle();
     // The training's own step; the KL stop is off so that every repetition
     // takes the whole step (gradient and Adam included).
     let cfg = PpoConfig {
@@ -106,7 +130,8 @@ pub fn bench_update(config: &Config, minibatch: usize, reps: usize) -> anyhow::R
     let threads = cfg.gradient_threads();
     let mut step = |phases: &mut UpdateTimes| -> anyhow::Result<f64> {
         let t = Instant::now();
-        let mb = buffer.minibatch_parts(&indices, &advantages, &returns, threads)?;
+        let indices = minibatches.next().expect("an endless cycle");
+        let mb = buffer.minibatch_parts(indices, &advantages, &returns, threads)?;
         phases.batch_s += t.elapsed().as_secs_f64();
         minibatch_step(&model, &mut adam, &mut params, &mb, &cfg, None, phases)?;
         Ok(t.elapsed().as_secs_f64() * 1e3)

@@ -188,8 +188,16 @@ impl RolloutBuffer {
     fn gather_graphs(&self, indices: &[usize], n: usize) -> (Vec<f32>, Vec<f32>) {
         let mut nodes = Vec::with_capacity(indices.len() * n * NODE_FEATURES);
         let mut attention = Vec::with_capacity(indices.len() * n * n);
-        for &i in indices {
+        // The rows are random, so the hardware cannot foresee them: ask for
+        // the rows a few ahead while copying this one.
+        const AHEAD: usize = 6;
+        for (k, &i) in indices.iter().enumerate() {
             debug_assert_eq!(self.graph_nodes[i], n);
+            if let Some(&next) = indices.get(k + AHEAD) {
+                let (nf, na) = self.slot(next);
+                prefetch(&self.nodes[nf..nf + n * NODE_FEATURES]);
+                prefetch(&self.attention[na..na + n * n]);
+            }
             let (nf, na) = self.slot(i);
             nodes.extend_from_slice(&self.nodes[nf..nf + n * NODE_FEATURES]);
             attention.extend_from_slice(&self.attention[na..na + n * n]);
@@ -230,11 +238,26 @@ impl RolloutBuffer {
         let advantages: Vec<f32> = order.iter().map(|&i| advantages[i]).collect();
         let normalized = normalize_advantages(&advantages);
         let share = order.len().div_ceil(parts.clamp(1, order.len().max(1))).max(1);
-        order
-            .chunks(share)
-            .zip(normalized.chunks(share))
-            .map(|(rows, adv)| self.share(rows, adv, returns))
-            .collect()
+        let shares: Vec<(&[usize], &[f32])> = order.chunks(share).zip(normalized.chunks(share)).collect();
+        let Some(((first_rows, first_adv), others)) = shares.split_first() else {
+            return Ok(Vec::new());
+        };
+        // Each share gathered on a thread of its own: random rows of the
+        // buffer miss the caches, and two threads keep twice the loads in flight.
+        std::thread::scope(|scope| {
+            let others: Vec<_> = others
+                .iter()
+                .map(|&(rows, adv)| scope.spawn(move || self.share(rows, adv, returns)))
+                .collect();
+            let first = self.share(first_rows, first_adv, returns);
+            std::iter::once(first)
+                .chain(
+                    others
+                        .into_iter()
+                        .map(|h| h.join().expect("a gathering thread panicked")),
+                )
+                .collect()
+        })
     }
 
     /// One share of a minibatch: the transitions `rows` (grouped by graph
@@ -277,6 +300,24 @@ impl RolloutBuffer {
         let returns = adv.iter().zip(&self.values).map(|(a, v)| a + v).collect();
         (adv, returns)
     }
+}
+
+/// Asks the CPU to bring `values` into its caches; only a hint, it changes
+/// nothing else (and does nothing off x86-64).
+fn prefetch(values: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        // Every 64-byte line the values touch: one address a line, and the
+        // last value for the line a misaligned start leaves over.
+        let lines = values.iter().step_by(16).chain(values.last());
+        for v in lines {
+            // SAFETY: a prefetch reads nothing and cannot fault; SSE is part of x86-64.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>((v as *const f32).cast()) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = values;
 }
 
 /// One minibatch of transitions, as the loss takes them. Row `k` of every
