@@ -280,8 +280,8 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
             "With the gradient data-parallel over {threads} threads (`ppo.threads`, each a share of the graphs; \
              runs interleaved with the one-thread ones): **{many:.2} ms**, {:.2}x. Two single-thread processes side \
              by side run about 1.26x slower each on this machine (`../shared/notes/two-cores.md`: the shared L3 \
-             and memory path), which bounds two threads near 1.6x; the minibatch's assembly, the gradient sum and \
-             Adam stay on one thread.\n",
+             and memory path), which bounds two threads near 1.6x; each share is gathered on its own thread, and the \
+             gradient sum and Adam stay on one.\n",
             one / many.max(1e-9)
         )?;
     }
