@@ -7,6 +7,7 @@ use model::GraphBatch;
 use shm_types::{ACTION_DIM, NODE_FEATURES};
 
 use super::gae::{advantages, GaeStep};
+use super::threads::each_on_a_thread;
 
 /// The transitions of `n_envs` segments of `n_steps` steps, each a graph of
 /// at most `n_nodes` nodes (fewer where the obstacle count is mixed: a
@@ -239,25 +240,11 @@ impl RolloutBuffer {
         let normalized = normalize_advantages(&advantages);
         let share = order.len().div_ceil(parts.clamp(1, order.len().max(1))).max(1);
         let shares: Vec<(&[usize], &[f32])> = order.chunks(share).zip(normalized.chunks(share)).collect();
-        let Some(((first_rows, first_adv), others)) = shares.split_first() else {
-            return Ok(Vec::new());
-        };
         // Each share gathered on a thread of its own: random rows of the
         // buffer miss the caches, and two threads keep twice the loads in flight.
-        std::thread::scope(|scope| {
-            let others: Vec<_> = others
-                .iter()
-                .map(|&(rows, adv)| scope.spawn(move || self.share(rows, adv, returns)))
-                .collect();
-            let first = self.share(first_rows, first_adv, returns);
-            std::iter::once(first)
-                .chain(
-                    others
-                        .into_iter()
-                        .map(|h| h.join().expect("a gathering thread panicked")),
-                )
-                .collect()
-        })
+        each_on_a_thread(&shares, |&(rows, adv)| self.share(rows, adv, returns))
+            .into_iter()
+            .collect()
     }
 
     /// One share of a minibatch: the transitions `rows` (grouped by graph

@@ -22,6 +22,7 @@ use rand_pcg::Pcg64Mcg;
 use super::adam::{clip_global_norm, Adam};
 use super::loss::{minibatch_loss, LossCoefficients, LossInputs, MinibatchLoss};
 use super::rollout::{Minibatch, RolloutBuffer};
+use super::threads::each_on_a_thread;
 
 /// What an update reports (means over the minibatches that were evaluated).
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -322,21 +323,8 @@ fn parallel_gradient(
             forward_s,
         ))
     };
-    let results: Vec<anyhow::Result<Share>> = std::thread::scope(|scope| {
-        let others: Vec<_> = parts[1..]
-            .iter()
-            .zip(&rows[1..])
-            .map(|(mb, &n)| scope.spawn(move || share(mb, n as f64 / total)))
-            .collect();
-        let first = share(&parts[0], rows[0] as f64 / total);
-        std::iter::once(first)
-            .chain(
-                others
-                    .into_iter()
-                    .map(|h| h.join().expect("a gradient thread panicked")),
-            )
-            .collect()
-    });
+    let shares: Vec<(&Minibatch, usize)> = parts.iter().zip(rows.iter().copied()).collect();
+    let results = each_on_a_thread(&shares, |&(mb, n)| share(mb, n as f64 / total));
     let mut reported = ReportedLoss::default();
     let mut flat: Vec<f32> = Vec::new();
     let mut first_forward_s = 0.0;
