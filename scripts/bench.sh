@@ -158,5 +158,6 @@ awk -v a="$start" -v b="$end" -v n="$cores" -v k="$e2e_iters" \
 
 probe "the end"
 
-"$bin/learner" bench-report --dir "$work" --out "$out" --plots "$plots" --notes "$root/bench/tried.md"
+"$bin/learner" bench-report --dir "$work" --out "$out" --plots "$plots" --notes "$root/bench/tried.md" \
+  --in-process "$root/results/experiments"
 say "wrote $out and $plots/"

@@ -123,6 +123,8 @@ fn bench_sh_quick_writes_a_complete_report_with_its_plots() {
         "| FAM-HGNN | ",
         "| GAT | ",
         "| MLP | ",
+        "Its training success rate over its last 1 iteration: **",
+        "No in-process run of 1 iterations in `",
     ] {
         assert!(md.contains(section), "no `{section}` in:\n{md}");
     }

@@ -264,6 +264,10 @@ enum Command {
         /// Hand-written notes appended as they are (what was tried).
         #[arg(long)]
         notes: Option<PathBuf>,
+        /// In-process runs of the end-to-end run's config (`fam-hgnn-s*/metrics.csv`):
+        /// its final success rate is set beside theirs.
+        #[arg(long)]
+        in_process: Option<PathBuf>,
     },
     /// A peer process of bench-transport.
     #[command(hide = true)]
@@ -607,8 +611,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             plots,
             notes,
+            in_process,
         } => {
-            learner::report::benchmarks::write_report(&dir, &out, &plots, notes.as_deref())?;
+            learner::report::benchmarks::write_report(
+                &dir,
+                &out,
+                &plots,
+                notes.as_deref(),
+                in_process.as_deref(),
+            )?;
             actor::say!("wrote {}", out.display());
             Ok(())
         }

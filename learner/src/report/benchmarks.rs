@@ -25,7 +25,16 @@ use crate::train::metrics::MetricsTable;
 
 /// Writes `out` (markdown) and its plots into `plots` from the folder `dir`;
 /// `notes` (markdown, optional) is included as the section on what was tried.
-pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) -> anyhow::Result<()> {
+/// `in_process`, optional, is a folder of in-process runs of the same
+/// config (`fam-hgnn-s*/metrics.csv`), whose final success rates the
+/// end-to-end run's is set beside.
+pub fn write_report(
+    dir: &Path,
+    out: &Path,
+    plots: &Path,
+    notes: Option<&Path>,
+    in_process: Option<&Path>,
+) -> anyhow::Result<()> {
     std::fs::create_dir_all(plots)?;
     actor::tools::font::register_plot_font()?;
     let commands = read_commands(&dir.join("commands.tsv"))?;
@@ -391,6 +400,7 @@ pub fn write_report(dir: &Path, out: &Path, plots: &Path, notes: Option<&Path>) 
         mean("chunk_p50_us")?,
         mean("chunk_p99_us")?
     )?;
+    end_to_end_success(&mut md, &m, in_process)?;
 
     if let Some(notes) = notes {
         let text =
@@ -632,6 +642,96 @@ fn plot_scaling(out: &Path, curves: &BTreeMap<u64, Vec<(f64, f64)>>) -> anyhow::
 /// The same minibatch step in PyTorch (`bench/torch_step.py`, runs
 /// interleaved with ours: `torch.jsonl` and `update-threads.jsonl`), as a
 /// ratio per thread count; or why it was skipped (`torch-skipped.txt`).
+/// Iterations at the end of a run whose training success rates make its
+/// final figure: one iteration's 40 or so episodes swing by tens of points.
+const FINAL_ITERATIONS: usize = 10;
+
+/// The mean training success rate of the last [`FINAL_ITERATIONS`] of a
+/// run (iterations where no episode ended skipped); `None` if none ended.
+fn final_success(m: &MetricsTable) -> anyhow::Result<Option<f64>> {
+    let rates = m.column("success_rate")?;
+    let last: Vec<f64> = rates[rates.len().saturating_sub(FINAL_ITERATIONS)..]
+        .iter()
+        .copied()
+        .filter(|r| r.is_finite())
+        .collect();
+    Ok((!last.is_empty()).then(|| last.iter().sum::<f64>() / last.len() as f64))
+}
+
+/// The end-to-end run's final training success rate, beside the in-process
+/// runs' of `in_process` (the same config, one process) where given: the
+/// actor processes and shared memory must not change what is learned.
+fn end_to_end_success(md: &mut String, m: &MetricsTable, in_process: Option<&Path>) -> anyhow::Result<()> {
+    let Some(ours) = final_success(m)? else {
+        writeln!(
+            md,
+            "No episode ended in the run's last {FINAL_ITERATIONS} iterations.\n"
+        )?;
+        return Ok(());
+    };
+    let k = FINAL_ITERATIONS.min(m.rows.len());
+    write!(
+        md,
+        "Its training success rate over its last {k} iteration{}: **{:.1}%**.",
+        if k == 1 { "" } else { "s" },
+        100.0 * ours
+    )?;
+    let mut theirs = Vec::new();
+    if let Some(folder) = in_process {
+        let mut runs: Vec<_> = std::fs::read_dir(folder)
+            .with_context(|| format!("cannot read {}", folder.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.file_name()
+                    .and_then(|n| n.to_str())
+                    .and_then(|n| n.strip_prefix("fam-hgnn-s"))
+                    .is_some_and(|seed| seed.parse::<u32>().is_ok())
+            })
+            .collect();
+        runs.sort();
+        for run in runs {
+            let metrics = MetricsTable::read(&run.join("metrics.csv"))?;
+            if metrics.rows.len() == m.rows.len() {
+                if let Some(rate) = final_success(&metrics)? {
+                    theirs.push(rate);
+                }
+            }
+        }
+    }
+    match (in_process, theirs.is_empty()) {
+        (Some(folder), false) => {
+            let (lo, hi) = theirs
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &r| {
+                    (lo.min(r), hi.max(r))
+                });
+            writeln!(
+                md,
+                " The in-process runs of the same config and length (`{}/fam-hgnn-s*`, {} seeds): {:.1}% to \
+                 {:.1}%, median {:.1}%; this run is {} their range.\n",
+                folder.display(),
+                theirs.len(),
+                100.0 * lo,
+                100.0 * hi,
+                100.0 * median(&theirs),
+                if (lo..=hi).contains(&ours) {
+                    "inside"
+                } else {
+                    "outside"
+                }
+            )?;
+        }
+        (Some(folder), true) => writeln!(
+            md,
+            " No in-process run of {} iterations in `{}` to set it beside.\n",
+            m.rows.len(),
+            folder.display()
+        )?,
+        (None, _) => writeln!(md, "\n")?,
+    }
+    Ok(())
+}
+
 /// The host-speed probes as a table: the same one-thread step before each
 /// section and at the end. A shared VM runs the same code up to twice as
 /// slow from one quarter of an hour to the next, so figures from different
@@ -826,5 +926,50 @@ mod tests {
         host_speed(&mut md, dir.path(), "bench-update").unwrap();
         assert!(md.contains("| 4. the learner | 9.00 ms | 1.80x |"), "{md}");
         assert!(md.contains("took 1.80x as long at the slowest probe"), "{md}");
+    }
+
+    #[test]
+    fn the_end_to_end_success_is_set_beside_the_in_process_seeds_of_its_length() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |path: &Path, rates: &[&str]| {
+            let rows: Vec<String> = rates
+                .iter()
+                .enumerate()
+                .map(|(i, r)| format!("{},{r}\n", i + 1))
+                .collect();
+            std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+            std::fs::write(path, format!("iteration,success_rate\n{}", rows.concat())).unwrap();
+        };
+        // Twelve iterations: the first two fall outside the last ten.
+        let ours: Vec<&str> = ["0.0", "0.0"]
+            .into_iter()
+            .chain(["0.9"; 9])
+            .chain(["NaN"])
+            .collect();
+        write(&dir.path().join("e2e.csv"), &ours);
+        let runs = dir.path().join("experiments");
+        write(
+            &runs.join("fam-hgnn-s0/metrics.csv"),
+            &[["0.5"; 11].as_slice(), &["0.7"]].concat(),
+        );
+        write(&runs.join("fam-hgnn-s1/metrics.csv"), &["0.95"; 12]);
+        write(&runs.join("fam-hgnn-s2/metrics.csv"), &["0.1"; 5]); // another length
+        write(&runs.join("fam-hgnn-heads-32-s0/metrics.csv"), &["0.0"; 12]); // a study
+        let m = MetricsTable::read(&dir.path().join("e2e.csv")).unwrap();
+
+        let mut md = String::new();
+        end_to_end_success(&mut md, &m, Some(&runs)).unwrap();
+        assert!(md.contains("last 10 iterations: **90.0%**"), "{md}");
+        assert!(
+            md.contains("2 seeds): 52.0% to 95.0%, median 73.5%; this run is inside"),
+            "{md}"
+        );
+
+        let mut md = String::new();
+        end_to_end_success(&mut md, &m, None).unwrap();
+        assert_eq!(
+            md,
+            "Its training success rate over its last 10 iterations: **90.0%**.\n\n"
+        );
     }
 }
