@@ -91,20 +91,14 @@ pub fn bench_update(config: &Config, minibatch: usize, reps: usize) -> anyhow::R
     let (nodes, att, n) = sample_graphs(config, minibatch)?;
     let transitions = (config.ppo.n_envs * config.ppo.n_steps).max(minibatch);
     let mut buffer = RolloutBuffer::new(1, transitions, n);
-    for (dst, src) in buffer
-        .nodes
-        .chunks_mut(nodes.len())
-        .zip(std::iter::repeat(&nodes))
-    {
-        dst.copy_from_slice(&src[..dst.len()]);
-    }
-    for (dst, src) in buffer
-        .attention
-        .chunks_mut(att.len())
-        .zip(std::iter::repeat(&att))
-    {
-        dst.copy_from_slice(&src[..dst.len()]);
-    }
+    // Every slot filled, the sampled graphs over and over.
+    let tile = |dst: &mut [f32], src: &[f32]| {
+        for chunk in dst.chunks_mut(src.len()) {
+            chunk.copy_from_slice(&src[..chunk.len()]);
+        }
+    };
+    tile(&mut buffer.nodes, &nodes);
+    tile(&mut buffer.attention, &att);
     for (i, action) in buffer.actions.iter_mut().enumerate() {
         *action = [
             ((2 * i) % 13) as f32 / 6.0 - 1.0,

@@ -20,7 +20,7 @@ use plotters::prelude::*;
 use serde_json::Value;
 
 use crate::report::plot::PALETTE;
-use crate::stats::median;
+use crate::stats::{mean, median};
 use crate::train::metrics::MetricsTable;
 
 /// Writes `out` (markdown) and its plots into `plots` from the folder `dir`;
@@ -639,9 +639,6 @@ fn plot_scaling(out: &Path, curves: &BTreeMap<u64, Vec<(f64, f64)>>) -> anyhow::
     Ok(())
 }
 
-/// The same minibatch step in PyTorch (`bench/torch_step.py`, runs
-/// interleaved with ours: `torch.jsonl` and `update-threads.jsonl`), as a
-/// ratio per thread count; or why it was skipped (`torch-skipped.txt`).
 /// Iterations at the end of a run whose training success rates make its
 /// final figure: one iteration's 40 or so episodes swing by tens of points.
 const FINAL_ITERATIONS: usize = 10;
@@ -655,7 +652,7 @@ fn final_success(m: &MetricsTable) -> anyhow::Result<Option<f64>> {
         .copied()
         .filter(|r| r.is_finite())
         .collect();
-    Ok((!last.is_empty()).then(|| last.iter().sum::<f64>() / last.len() as f64))
+    Ok((!last.is_empty()).then(|| mean(&last)))
 }
 
 /// The end-to-end run's final training success rate, beside the in-process
@@ -700,11 +697,7 @@ fn end_to_end_success(md: &mut String, m: &MetricsTable, in_process: Option<&Pat
     }
     match (in_process, theirs.is_empty()) {
         (Some(folder), false) => {
-            let (lo, hi) = theirs
-                .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &r| {
-                    (lo.min(r), hi.max(r))
-                });
+            let (lo, hi) = extent(&theirs);
             writeln!(
                 md,
                 " The in-process runs of the same config and length (`{}/fam-hgnn-s*`, {} seeds): {:.1}% to \
@@ -732,6 +725,13 @@ fn end_to_end_success(md: &mut String, m: &MetricsTable, in_process: Option<&Pat
     Ok(())
 }
 
+/// The smallest and the largest of `v`.
+fn extent(v: &[f64]) -> (f64, f64) {
+    v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
+        (lo.min(x), hi.max(x))
+    })
+}
+
 /// The host-speed probes as a table: the same one-thread step before each
 /// section and at the end. A shared VM runs the same code up to twice as
 /// slow from one quarter of an hour to the next, so figures from different
@@ -752,9 +752,7 @@ fn host_speed(md: &mut String, dir: &Path, command: &str) -> anyhow::Result<()> 
     };
     writeln!(
         md,
-        "## The host's speed during this run
-
-Command: `{command}`: the same one-thread minibatch step \
+        "## The host's speed during this run\n\nCommand: `{command}`: the same one-thread minibatch step \
          (section 4) measured between the sections.\n\n| measured before | step | against the first |\n|---|---:|---:|"
     )?;
     for (when, ms) in &steps {
@@ -765,8 +763,7 @@ Command: `{command}`: the same one-thread minibatch step \
         };
         writeln!(md, "| {when} | {ms:.2} ms | {:.2}x |", ms / first)?;
     }
-    let fastest = steps.iter().map(|s| s.1).fold(f64::INFINITY, f64::min);
-    let slowest = steps.iter().map(|s| s.1).fold(0.0, f64::max);
+    let (fastest, slowest) = extent(&steps.iter().map(|s| s.1).collect::<Vec<_>>());
     let spread = slowest / fastest;
     if spread < 1.15 {
         writeln!(
@@ -785,6 +782,9 @@ Command: `{command}`: the same one-thread minibatch step \
     Ok(())
 }
 
+/// The same minibatch step in PyTorch (`bench/torch_step.py`, runs
+/// interleaved with ours: `torch.jsonl` and `update-threads.jsonl`), as a
+/// ratio per thread count; or why it was skipped (`torch-skipped.txt`).
 fn torch_comparison(md: &mut String, dir: &Path, command: &str, ours_one_thread: f64) -> anyhow::Result<()> {
     if let Ok(why) = std::fs::read_to_string(dir.join("torch-skipped.txt")) {
         writeln!(md, "The same step in PyTorch: skipped ({}).\n", why.trim())?;
