@@ -381,7 +381,8 @@ pub fn write_report(
     writeln!(
         md,
         "{} iterations with {} actor processes: {} transitions in {:.1} s of wall time including start-up \
-         ({} transitions/s; {} transitions/s over the iterations alone). Per iteration, the actors waited \
+         ({} transitions/s; {} transitions/s over the iterations' collection and update alone, {:.1} s). Per \
+         iteration, the actors waited \
          {:.1}% of the time for weights (they are idle while the learner updates: PPO is synchronous), and the \
          learner {:.1}% for data.\n",
         m.rows.len(),
@@ -389,7 +390,8 @@ pub fn write_report(
         thousands(transitions),
         wall,
         thousands(transitions / wall),
-        thousands(mean("transitions_per_s")?),
+        thousands(transitions / (iteration * m.rows.len() as f64)),
+        iteration * m.rows.len() as f64,
         100.0 * mean("actor_wait_s")? / iteration,
         100.0 * (collect - mean("publish_s")?) / iteration
     )?;
