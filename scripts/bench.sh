@@ -41,10 +41,10 @@ if [ "$quick" = 1 ]; then
   mode=quick env_seconds=0.5 env_reps=1 update_reps=1 update_inner=10
   collect_actors="1,2" collect_envs="1,4" collect_steps=512 collect_iters=2 e2e_iters=1 probe_reps=3
 else
-  mode=full env_seconds=3 env_reps=3 update_reps=3 update_inner=20
+  mode=full env_seconds=3 env_reps=3 update_reps=3 update_inner=100
   collect_actors="$(seq -s, 1 $((2 * cores)))" collect_envs="1,4,16" collect_steps=2048 collect_iters=3
   e2e_iters=300   # the whole paper run
-  probe_reps=20
+  probe_reps=100
 fi
 
 work="$(mktemp -d "${TMPDIR:-/tmp}/fam-hgnn-bench.XXXXXX")"
@@ -113,7 +113,7 @@ if ! "$torch_python" -c 'import torch' 2> /dev/null; then
     echo "no python3 on this machine" > "$work/torch-skipped.txt"
   else
     say "installing PyTorch from PyPI into target/torch-venv (once)"
-    { python3 -m venv "$root/target/torch-venv" && "$root/target/torch-venv/bin/pip" install --quiet torch; } >&2 ||
+    { python3 -m venv "$root/target/torch-venv" && "$root/target/torch-venv/bin/pip" install --quiet torch numpy; } >&2 ||
       echo "PyTorch could not be installed from PyPI" > "$work/torch-skipped.txt"
   fi
 fi

@@ -21,6 +21,9 @@ use crate::ppo::rollout::RolloutBuffer;
 use crate::ppo::{minibatch_step, UpdateTimes};
 use crate::stats::median;
 
+/// Untimed steps before the timed ones.
+const WARM_UP_STEPS: usize = 3;
+
 /// The measured times (medians).
 #[derive(Debug, Clone, Serialize)]
 pub struct UpdateBench {
@@ -130,7 +133,11 @@ pub fn bench_update(config: &Config, minibatch: usize, reps: usize) -> anyhow::R
         minibatch_step(&model, &mut adam, &mut params, &mb, &cfg, None, phases)?;
         Ok(t.elapsed().as_secs_f64() * 1e3)
     };
-    step(&mut UpdateTimes::default())?;
+    // The first steps of a process run slower (its heap and its threads'
+    // stacks still growing); untimed, as many as `bench/torch_step.py` takes.
+    for _ in 0..WARM_UP_STEPS {
+        step(&mut UpdateTimes::default())?;
+    }
     let update_ms = median(
         &(0..reps)
             .map(|_| step(&mut phases))

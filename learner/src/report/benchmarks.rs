@@ -402,7 +402,7 @@ pub fn write_report(
         mean("chunk_p50_us")?,
         mean("chunk_p99_us")?
     )?;
-    end_to_end_success(&mut md, &m, in_process)?;
+    end_to_end_success(&mut md, &m, in_process.map(|p| (p, rel(p))))?;
 
     if let Some(notes) = notes {
         let text =
@@ -660,7 +660,12 @@ fn final_success(m: &MetricsTable) -> anyhow::Result<Option<f64>> {
 /// The end-to-end run's final training success rate, beside the in-process
 /// runs' of `in_process` (the same config, one process) where given: the
 /// actor processes and shared memory must not change what is learned.
-fn end_to_end_success(md: &mut String, m: &MetricsTable, in_process: Option<&Path>) -> anyhow::Result<()> {
+/// `in_process` is the folder of in-process runs and how the report names it.
+fn end_to_end_success(
+    md: &mut String,
+    m: &MetricsTable,
+    in_process: Option<(&Path, String)>,
+) -> anyhow::Result<()> {
     let Some(ours) = final_success(m)? else {
         writeln!(
             md,
@@ -676,7 +681,7 @@ fn end_to_end_success(md: &mut String, m: &MetricsTable, in_process: Option<&Pat
         100.0 * ours
     )?;
     let mut theirs = Vec::new();
-    if let Some(folder) = in_process {
+    if let Some((folder, _)) = &in_process {
         let mut runs: Vec<_> = std::fs::read_dir(folder)
             .with_context(|| format!("cannot read {}", folder.display()))?
             .filter_map(|e| e.ok().map(|e| e.path()))
@@ -698,13 +703,13 @@ fn end_to_end_success(md: &mut String, m: &MetricsTable, in_process: Option<&Pat
         }
     }
     match (in_process, theirs.is_empty()) {
-        (Some(folder), false) => {
+        (Some((_, shown)), false) => {
             let (lo, hi) = extent(&theirs);
             writeln!(
                 md,
                 " The in-process runs of the same config and length (`{}/fam-hgnn-s*`, {} seeds): {:.1}% to \
                  {:.1}%, median {:.1}%; this run is {} their range.\n",
-                folder.display(),
+                shown,
                 theirs.len(),
                 100.0 * lo,
                 100.0 * hi,
@@ -716,11 +721,10 @@ fn end_to_end_success(md: &mut String, m: &MetricsTable, in_process: Option<&Pat
                 }
             )?;
         }
-        (Some(folder), true) => writeln!(
+        (Some((_, shown)), true) => writeln!(
             md,
-            " No in-process run of {} iterations in `{}` to set it beside.\n",
+            " No in-process run of {} iterations in `{shown}` to set it beside.\n",
             m.rows.len(),
-            folder.display()
         )?,
         (None, _) => writeln!(md, "\n")?,
     }
@@ -960,10 +964,10 @@ mod tests {
         let m = MetricsTable::read(&dir.path().join("e2e.csv")).unwrap();
 
         let mut md = String::new();
-        end_to_end_success(&mut md, &m, Some(&runs)).unwrap();
+        end_to_end_success(&mut md, &m, Some((&runs, "results/experiments".into()))).unwrap();
         assert!(md.contains("last 10 iterations: **90.0%**"), "{md}");
         assert!(
-            md.contains("2 seeds): 52.0% to 95.0%, median 73.5%; this run is inside"),
+            md.contains("(`results/experiments/fam-hgnn-s*`, 2 seeds): 52.0% to 95.0%, median 73.5%; this run is inside"),
             "{md}"
         );
 
