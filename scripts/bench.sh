@@ -13,7 +13,7 @@
 # 3 collection throughput against actors (bench-collect), 4 the learner
 # (bench-update on one thread and on every core, the same step in PyTorch
 # beside it, every model's step, and the iteration split of section 5's run), 5 end to end (scripts/launch.sh on configs/paper.toml:
-# the whole 300-iteration paper run, about ten minutes; one iteration with
+# the whole 300-iteration paper run, a few minutes; one iteration with
 # --quick).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
