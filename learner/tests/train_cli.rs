@@ -512,4 +512,5 @@ fn a_mixed_size_run_trains_on_several_graph_sizes_and_transfers() {
         .unwrap();
     let text = ok(&out);
     assert!(text.contains("\"obstacles\": 13"), "{text}");
+    std::fs::remove_dir_all(dir).unwrap();
 }
