@@ -133,8 +133,8 @@ pub fn bench_update(config: &Config, minibatch: usize, reps: usize) -> anyhow::R
         minibatch_step(&model, &mut adam, &mut params, &mb, &cfg, None, phases)?;
         Ok(t.elapsed().as_secs_f64() * 1e3)
     };
-    // The first steps of a process run slower (its heap and its threads'
-    // stacks still growing); untimed, as many as `bench/torch_step.py` takes.
+    // A fresh process's first steps run slower than the rest: untimed, as
+    // many as `bench/torch_step.py` takes.
     for _ in 0..WARM_UP_STEPS {
         step(&mut UpdateTimes::default())?;
     }

@@ -376,22 +376,22 @@ pub fn write_report(
 
     // 5. End to end.
     let wall = num(&e2e, "seconds")?;
+    let iterations_s = iteration * m.rows.len() as f64;
     let transitions = m.column("transitions")?.last().copied().unwrap_or(0.0);
     writeln!(md, "## 5. End to end\n\nCommand: `{}`\n", cmd("e2e"))?;
     writeln!(
         md,
         "{} iterations with {} actor processes: {} transitions in {:.1} s of wall time including start-up \
          ({} transitions/s; {} transitions/s over the iterations' collection and update alone, {:.1} s). Per \
-         iteration, the actors waited \
-         {:.1}% of the time for weights (they are idle while the learner updates: PPO is synchronous), and the \
+         iteration, the actors waited {:.1}% of the time for weights (they are idle while the learner updates: PPO is synchronous), and the \
          learner {:.1}% for data.\n",
         m.rows.len(),
         num(&e2e, "actors")?,
         thousands(transitions),
         wall,
         thousands(transitions / wall),
-        thousands(transitions / (iteration * m.rows.len() as f64)),
-        iteration * m.rows.len() as f64,
+        thousands(transitions / iterations_s),
+        iterations_s,
         100.0 * mean("actor_wait_s")? / iteration,
         100.0 * (collect - mean("publish_s")?) / iteration
     )?;
