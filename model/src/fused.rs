@@ -18,7 +18,7 @@ use shm_types::NODE_FEATURES;
 use crate::config::Activation;
 
 use crate::lanes::{
-    fma_lanes, fma_scalar, lanes_mut, load_group, Avx2, GroupedNetwork, GroupedOp, L, LANES, ZERO,
+    fma_lanes, fma_scalar, lanes_mut, load_group, prefetch, Avx2, GroupedNetwork, GroupedOp, L, LANES, ZERO,
 };
 use wide::f32x8 as V;
 
@@ -180,7 +180,49 @@ fn linear_back_sized<const I: usize, const O: usize>(
     dx: Option<&mut [L]>,
     rows: usize,
 ) {
-    linear_back_dyn(p, dp, w, I, O, dy, x, s, dx, rows)
+    let (dw, db) = dp[w..w + O * I + O].split_at_mut(O * I);
+    param_grads_sized::<I, O>(dw, db, dy, x, s, rows);
+    input_grad(p, w, I, O, dy, dx, rows);
+}
+
+/// The weight's gradient `dw += sum_u dy_u x_u^T` and the bias's
+/// `db += sum_u s_u dy_u`, with the widths constants: one output's `I`
+/// weight sums (and all `O` bias sums) stay in registers while the rows
+/// pass once, where a sum at a time went over the rows `I * O` times, each
+/// pass a loop of its own. Every element still sums the rows in order.
+#[inline(always)]
+fn param_grads_sized<const I: usize, const O: usize>(
+    dw: &mut [L],
+    db: &mut [L],
+    dy: &[L],
+    x: &[L],
+    s: Option<&[L]>,
+    rows: usize,
+) {
+    for j in 0..O {
+        let row: &mut [L; I] = (&mut dw[j * I..(j + 1) * I]).try_into().expect("a row of I");
+        let mut acc = *row;
+        for u in 0..rows {
+            let d = &dy[u * O + j];
+            let xu: &[L; I] = x[u * I..(u + 1) * I].try_into().expect("a row of I");
+            for (a, xi) in acc.iter_mut().zip(xu) {
+                fma_lanes(a, d, xi);
+            }
+        }
+        *row = acc;
+    }
+    let db: &mut [L; O] = db.try_into().expect("O biases");
+    let mut acc = *db;
+    for u in 0..rows {
+        let dyu: &[L; O] = dy[u * O..(u + 1) * O].try_into().expect("a row of O");
+        for (a, d) in acc.iter_mut().zip(dyu) {
+            match s {
+                Some(s) => fma_lanes(a, d, &s[u]),
+                None => (0..LANES).for_each(|l| a[l] += d[l]),
+            }
+        }
+    }
+    *db = acc;
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -218,6 +260,12 @@ fn linear_back_dyn(
         }
         *acc = t;
     }
+    input_grad(p, w, inp, out, dy, dx, rows);
+}
+
+/// `dx_u += W^T dy_u` for each row, where an input gradient is wanted.
+#[inline(always)]
+fn input_grad(p: &[f32], w: usize, inp: usize, out: usize, dy: &[L], dx: Option<&mut [L]>, rows: usize) {
     let Some(dx) = dx else { return };
     let wt = &p[w..w + out * inp];
     for u in 0..rows {
@@ -780,6 +828,15 @@ impl GroupedNetwork for FusedGnn {
         &g.readout
     }
 
+    fn prefetch_group(&self, g: &Group) {
+        prefetch(&g.y);
+        g.h.iter().chain(&g.agg).for_each(|v| prefetch(v));
+        prefetch(&g.ysum);
+        prefetch(&g.readout);
+        prefetch(&g.argmax);
+        prefetch(&g.argmin);
+    }
+
     fn group_backward(&self, p: &[f32], g: &Group, dout: &[L], dp: &mut [V], scratch: &mut BackScratch) {
         self.backward_group_fast(p, g, dout, lanes_mut(dp), scratch)
     }
@@ -808,6 +865,53 @@ mod tests {
             weighted_rows_blocks(&mut blocked, &x, rows);
             let bits = |v: &[L]| -> Vec<u32> { v.iter().flatten().map(|x| x.to_bits()).collect() };
             assert_eq!(bits(&one_pass), bits(&blocked), "width {width}");
+        }
+    }
+
+    /// The paper's widths' register-held gradient sums are the general
+    /// loop's bit for bit, onto gradients already there, with and without
+    /// the bias scale and the input gradient.
+    #[test]
+    fn the_sized_linear_backward_is_the_general_one_bit_for_bit() {
+        let lanes_of = |len: usize, salt: f32| -> Vec<L> {
+            (0..len)
+                .map(|j| std::array::from_fn(|l| ((j * LANES + l) as f32 * 0.37 + salt).sin()))
+                .collect()
+        };
+        let bits = |v: &[L]| -> Vec<u32> { v.iter().flatten().map(|x| x.to_bits()).collect() };
+        for (inp, out) in [(6, 10), (10, 8)] {
+            for rows in [1, 7] {
+                for scaled in [false, true] {
+                    let w = 3;
+                    let p: Vec<f32> = (0..w + out * inp + out)
+                        .map(|k| (k as f32 * 0.71).cos())
+                        .collect();
+                    let (dy, x, s) = (
+                        lanes_of(rows * out, 1.0),
+                        lanes_of(rows * inp, 2.0),
+                        lanes_of(rows, 3.0),
+                    );
+                    let s = scaled.then_some(&s[..]);
+                    let mut sized = (lanes_of(p.len(), 4.0), lanes_of(rows * inp, 5.0));
+                    let mut general = sized.clone();
+                    linear_back(&p, &mut sized.0, w, inp, &dy, &x, s, Some(&mut sized.1));
+                    linear_back_dyn(
+                        &p,
+                        &mut general.0,
+                        w,
+                        inp,
+                        out,
+                        &dy,
+                        &x,
+                        s,
+                        Some(&mut general.1),
+                        rows,
+                    );
+                    let case = format!("{inp} -> {out}, {rows} rows, scaled {scaled}");
+                    assert_eq!(bits(&sized.0), bits(&general.0), "parameters, {case}");
+                    assert_eq!(bits(&sized.1), bits(&general.1), "inputs, {case}");
+                }
+            }
         }
     }
 }

@@ -20,7 +20,8 @@ use crate::config::Activation;
 use crate::fused::{eq19_readout, eq19_readout_back, matvec_acc};
 use crate::gat::{Dims, GatAttention, GroupAttention, VectorGrads, Vectors};
 use crate::lanes::{
-    fma_lanes, fma_scalar, lanes, lanes_mut, load_vectors, Avx2, GroupedNetwork, GroupedOp, L, LANES, ZERO,
+    fma_lanes, fma_scalar, lanes, lanes_mut, load_vectors, prefetch, Avx2, GroupedNetwork, GroupedOp, L,
+    LANES, ZERO,
 };
 
 /// One layer's place in the flat parameters: its projection `[H * F, in]`
@@ -509,6 +510,14 @@ impl GroupedNetwork for FusedGat {
 
     fn group_output<'a>(&self, g: &'a Group) -> &'a [L] {
         &g.readout
+    }
+
+    fn prefetch_group(&self, g: &Group) {
+        g.h.iter().chain(&g.z).for_each(|v| prefetch(v));
+        g.attention.iter().for_each(GroupAttention::prefetch);
+        prefetch(&g.readout);
+        prefetch(&g.argmax);
+        prefetch(&g.argmin);
     }
 
     fn group_backward(&self, p: &[f32], g: &Group, dout: &[L], dp: &mut [V], _scratch: &mut ()) {

@@ -19,7 +19,7 @@ use crate::fused::{
     activate, activation_back, add_bias, eq19_readout, eq19_readout_back, linear_back, matvec_acc, wanted,
     weighted_rows_acc, zeroed,
 };
-use crate::lanes::{lanes_mut, load_group, Avx2, GroupedNetwork, GroupedOp, L, LANES, ZERO};
+use crate::lanes::{lanes_mut, load_group, prefetch, Avx2, GroupedNetwork, GroupedOp, L, LANES, ZERO};
 use wide::f32x8 as V;
 
 /// One layer's place in the flat parameters (`Dense::flat` of the layers:
@@ -264,6 +264,14 @@ impl GroupedNetwork for FusedGcn {
 
     fn group_output<'a>(&self, g: &'a Group) -> &'a [L] {
         &g.readout
+    }
+
+    fn prefetch_group(&self, g: &Group) {
+        prefetch(&g.a);
+        g.h.iter().chain(&g.agg).for_each(|v| prefetch(v));
+        prefetch(&g.readout);
+        prefetch(&g.argmax);
+        prefetch(&g.argmin);
     }
 
     fn group_backward(&self, p: &[f32], g: &Group, dout: &[L], dp: &mut [V], scratch: &mut BackScratch) {

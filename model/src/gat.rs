@@ -196,6 +196,13 @@ pub(crate) struct GroupAttention {
     alpha: Vec<L>,
 }
 
+impl GroupAttention {
+    /// Brings the attention into the caches ([`crate::lanes::prefetch`]).
+    pub(crate) fn prefetch(&self) {
+        crate::lanes::prefetch(&self.alpha);
+    }
+}
+
 /// The sizes of one application.
 #[derive(Clone, Copy)]
 pub(crate) struct Dims {

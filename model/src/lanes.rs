@@ -54,6 +54,25 @@ pub fn mul_lanes(a: L, b: L) -> L {
     zip_lanes(a, b, |x, y| x * y)
 }
 
+/// Asks the CPU to bring `values` into its caches; only a hint, it changes
+/// nothing else (and does nothing off x86-64).
+pub fn prefetch<T>(values: &[T]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        // Every 64-byte line the values touch: one address a line, and the
+        // last value for the line a misaligned start leaves over.
+        let per_line = (64 / std::mem::size_of::<T>().max(1)).max(1);
+        let lines = values.iter().step_by(per_line).chain(values.last());
+        for v in lines {
+            // SAFETY: a prefetch reads nothing and cannot fault; SSE is part of x86-64.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>((v as *const T).cast()) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = values;
+}
+
 /// Proof that this CPU runs AVX2: only [`Avx2::detect`] builds one, after
 /// the CPU's check, so that a safe function handed one may call the AVX2
 /// kernels (`None` in its place takes the plain loops).
@@ -270,6 +289,11 @@ pub(crate) trait GroupedNetwork {
     ) -> Self::Group;
     /// A group's output, `[width]` lanes.
     fn group_output<'a>(&self, g: &'a Self::Group) -> &'a [L];
+    /// Brings a group's kept forward pass into the caches ([`prefetch`]),
+    /// asked for the group after the one whose backward runs: the groups
+    /// of a minibatch outgrow the core's own cache between the forward and
+    /// the backward.
+    fn prefetch_group(&self, _g: &Self::Group) {}
     /// Adds a group's parameter gradients, from its output's `dout`, to `dp`.
     fn group_backward(
         &self,
@@ -329,7 +353,12 @@ pub(crate) fn backward_groups<N: GroupedNetwork>(
     };
     let mut dp = vec![f32x8::ZERO; p.len()];
     let (mut dout, mut scratch) = (vec![ZERO; width], N::Scratch::default());
-    for (g, first) in groups.into_iter().zip((0..b).step_by(LANES)) {
+    let mut groups = groups.into_iter().peekable();
+    for first in (0..b).step_by(LANES) {
+        let g = groups.next().expect("a group per LANES graphs");
+        if let Some(next) = groups.peek() {
+            net.prefetch_group(next);
+        }
         dout.fill(ZERO);
         for l in 0..LANES.min(b - first) {
             for (k, d) in dout.iter_mut().enumerate() {

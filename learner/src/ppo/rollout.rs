@@ -3,6 +3,7 @@
 
 use actor::world::observation::GraphObservation;
 use candle_core::{Device, Tensor};
+use model::lanes::prefetch;
 use model::GraphBatch;
 use shm_types::{ACTION_DIM, NODE_FEATURES};
 
@@ -287,24 +288,6 @@ impl RolloutBuffer {
         let returns = adv.iter().zip(&self.values).map(|(a, v)| a + v).collect();
         (adv, returns)
     }
-}
-
-/// Asks the CPU to bring `values` into its caches; only a hint, it changes
-/// nothing else (and does nothing off x86-64).
-fn prefetch(values: &[f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        // Every 64-byte line the values touch: one address a line, and the
-        // last value for the line a misaligned start leaves over.
-        let lines = values.iter().step_by(16).chain(values.last());
-        for v in lines {
-            // SAFETY: a prefetch reads nothing and cannot fault; SSE is part of x86-64.
-            unsafe { _mm_prefetch::<_MM_HINT_T0>((v as *const f32).cast()) };
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = values;
 }
 
 /// One minibatch of transitions, as the loss takes them. Row `k` of every
