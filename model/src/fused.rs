@@ -18,7 +18,8 @@ use shm_types::NODE_FEATURES;
 use crate::config::Activation;
 
 use crate::lanes::{
-    fma_lanes, fma_scalar, lanes_mut, load_group, prefetch, Avx2, GroupedNetwork, GroupedOp, L, LANES, ZERO,
+    fma_lanes, fma_scalar, lanes_mut, load_group, prefetch, Avx2, GroupedNetwork, GroupedOp, Spares, L,
+    LANES, ZERO,
 };
 use wide::f32x8 as V;
 
@@ -55,6 +56,7 @@ impl LayerShape {
 pub struct FusedGnn {
     layers: Vec<LayerShape>,
     activation: Activation,
+    spares: Spares<Group>,
 }
 
 impl FusedGnn {
@@ -68,7 +70,11 @@ impl FusedGnn {
             layers.push(l);
             inp = out;
         }
-        Self { layers, activation }
+        Self {
+            layers,
+            activation,
+            spares: Spares::default(),
+        }
     }
 
     /// Applies the op.
@@ -393,16 +399,23 @@ pub(crate) fn activation_back(activation: Activation, d: &mut [L], y: &[L]) {
 
 /// The Eq. (19) readout of a group's last embeddings `h` (`[node * f + k]`,
 /// robot first, target second), `[5F]`, and per feature the first obstacle
-/// holding its max and its min (the readout's gradient goes to them).
+/// holding its max and its min (the readout's gradient goes to them), into
+/// `out`, `amax` and `amin` (their old values dropped, their room kept).
 #[inline(always)]
 pub(crate) fn eq19_readout(
     h: &[L],
     n: usize,
     f: usize,
-) -> (Vec<L>, Vec<[usize; LANES]>, Vec<[usize; LANES]>) {
+    out: &mut Vec<L>,
+    amax: &mut Vec<[usize; LANES]>,
+    amin: &mut Vec<[usize; LANES]>,
+) {
     let n_obs = n - 2;
-    let mut out = vec![ZERO; 5 * f];
-    let (mut amax, mut amin) = (vec![[0usize; LANES]; f], vec![[0usize; LANES]; f]);
+    let out = zeroed(out, 5 * f);
+    for a in [&mut *amax, &mut *amin] {
+        a.clear();
+        a.resize(f, [0; LANES]);
+    }
     out[..f].copy_from_slice(&h[..f]);
     out[f..2 * f].copy_from_slice(&h[f..2 * f]);
     // Lane by lane, as vectors: the running sum, max and min, and the
@@ -428,7 +441,6 @@ pub(crate) fn eq19_readout(
         amax[k] = imax.map(|i| i as usize);
         amin[k] = imin.map(|i| i as usize);
     }
-    (out, amax, amin)
 }
 
 /// Back through [`eq19_readout`]: the readout's gradient `dr` to the last
@@ -459,7 +471,7 @@ pub(crate) fn eq19_readout_back(
 }
 
 /// One group of up to eight graphs: inputs and every intermediate a backward needs.
-#[derive(Debug)]
+#[derive(Debug, Default)]
 pub(crate) struct Group {
     n: usize,
     /// `y[src * n + dst]`.
@@ -472,6 +484,9 @@ pub(crate) struct Group {
     agg: Vec<Vec<L>>,
     /// `sum_o y(o -> u)` for each node.
     ysum: Vec<L>,
+    /// The robot's and the target's messages to every obstacle, one layer's
+    /// at a time (the forward's scratch, kept with the group's buffers).
+    s24: Vec<L>,
     /// The Eq. (19) readout, `[5F]`.
     readout: Vec<L>,
     /// Per feature, the obstacle holding the max and the min (the readout's
@@ -507,8 +522,10 @@ impl FusedGnn {
     /// [`FusedGnn::forward_group`], compiled for AVX2 where the CPU has it
     /// (the lane loops then run eight wide); the arithmetic, and so every
     /// result, is the same on either path.
+    #[allow(clippy::too_many_arguments)]
     fn forward_group_fast(
         &self,
+        spare: Group,
         p: &[f32],
         nodes: &[f32],
         att: &[f32],
@@ -519,15 +536,17 @@ impl FusedGnn {
         #[cfg(target_arch = "x86_64")]
         if Avx2::detect().is_some() {
             // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
-            return unsafe { self.forward_group_avx2(p, nodes, att, b, n, first) };
+            return unsafe { self.forward_group_avx2(spare, p, nodes, att, b, n, first) };
         }
-        self.forward_group(p, nodes, att, b, n, first)
+        self.forward_group(spare, p, nodes, att, b, n, first)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
+    #[allow(clippy::too_many_arguments)]
     unsafe fn forward_group_avx2(
         &self,
+        spare: Group,
         p: &[f32],
         nodes: &[f32],
         att: &[f32],
@@ -535,7 +554,7 @@ impl FusedGnn {
         n: usize,
         first: usize,
     ) -> Group {
-        self.forward_group(p, nodes, att, b, n, first)
+        self.forward_group(spare, p, nodes, att, b, n, first)
     }
 
     /// [`FusedGnn::backward_group`], compiled for AVX2 where the CPU has it.
@@ -561,10 +580,13 @@ impl FusedGnn {
         self.backward_group(p, g, dr, dp, scratch)
     }
 
-    /// Loads graphs `first..first + 8` (zero-padded past `b`) and runs the forward pass.
+    /// Loads graphs `first..first + 8` (zero-padded past `b`) into `g` and
+    /// runs the forward pass there, every buffer refilled in place.
+    #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn forward_group(
         &self,
+        mut g: Group,
         p: &[f32],
         nodes: &[f32],
         att: &[f32],
@@ -572,39 +594,45 @@ impl FusedGnn {
         n: usize,
         first: usize,
     ) -> Group {
-        let (mut h0, mut y) = (Vec::new(), Vec::new());
-        load_group(nodes, b, n * NODE_FEATURES, first, &mut h0);
-        load_group(att, b, n * n, first, &mut y);
+        let layers = self.layers.len();
+        g.n = n;
+        g.h.resize_with(layers + 1, Vec::new);
+        g.agg.resize_with(layers, Vec::new);
+        let Group {
+            y,
+            h: hs,
+            agg: aggs,
+            ysum,
+            s24,
+            readout,
+            argmax,
+            argmin,
+            ..
+        } = &mut g;
+        load_group(nodes, b, n * NODE_FEATURES, first, &mut hs[0]);
+        load_group(att, b, n * n, first, y);
         let n_obs = n - 2;
-        let mut ysum = vec![ZERO; n];
+        let ysum = zeroed(ysum, n);
         for (u, s) in ysum.iter_mut().enumerate() {
             for o in 0..n_obs {
                 let w = &y[(o + 2) * n + u];
                 (0..LANES).for_each(|l| s[l] += w[l]);
             }
         }
-        let mut group = Group {
-            n,
-            y,
-            h: Vec::with_capacity(self.layers.len() + 1),
-            agg: Vec::with_capacity(self.layers.len()),
-            ysum,
-            readout: Vec::new(),
-            argmax: Vec::new(),
-            argmin: Vec::new(),
-        };
-        group.h.push(h0);
-        for shape in &self.layers {
+        let ysum = &*ysum;
+        for (li, shape) in self.layers.iter().enumerate() {
             let (inp, out) = (shape.inp, shape.out);
-            let h = group.h.last().expect("the input");
-            let y = &group.y;
+            let (done, next) = hs.split_at_mut(li + 1);
+            let h = &done[li];
+            let y = &*y;
             // Obstacle features summed at every node, weighted by attention.
-            let mut agg = vec![ZERO; n * inp];
+            let agg = zeroed(&mut aggs[li], n * inp);
             for u in 0..n {
                 let from = (2..n).filter(|&v| v != u).map(|v| (v, y[v * n + u]));
                 weighted_rows_acc(&mut agg[u * inp..(u + 1) * inp], h, from);
             }
-            let mut pre = vec![ZERO; n * out];
+            let agg = &*agg;
+            let pre = zeroed(&mut next[0], n * out);
             let node = |v: usize| &h[v * inp..(v + 1) * inp];
             {
                 let (r, rest) = pre.split_at_mut(out);
@@ -614,7 +642,7 @@ impl FusedGnn {
                 matvec_acc(r, &p[shape.w_msg(1)..], node(1), inp, Some(&y10));
                 add_bias(r, &p[shape.b_msg(1)..shape.b_msg(1) + out], Some(&y10));
                 matvec_acc(r, &p[shape.w_msg(3)..], &agg[..inp], inp, None);
-                add_bias(r, &p[shape.b_msg(3)..shape.b_msg(3) + out], Some(&group.ysum[0]));
+                add_bias(r, &p[shape.b_msg(3)..shape.b_msg(3) + out], Some(&ysum[0]));
                 matvec_acc(r, &p[shape.w_self(0)..], node(0), inp, None);
                 add_bias(r, &p[shape.b_self(0)..shape.b_self(0) + out], None);
                 // target: robot (0, y(r->t)), obstacles (5), self (1)
@@ -622,12 +650,11 @@ impl FusedGnn {
                 matvec_acc(t, &p[shape.w_msg(0)..], node(0), inp, Some(&y01));
                 add_bias(t, &p[shape.b_msg(0)..shape.b_msg(0) + out], Some(&y01));
                 matvec_acc(t, &p[shape.w_msg(5)..], &agg[inp..2 * inp], inp, None);
-                add_bias(t, &p[shape.b_msg(5)..shape.b_msg(5) + out], Some(&group.ysum[1]));
+                add_bias(t, &p[shape.b_msg(5)..shape.b_msg(5) + out], Some(&ysum[1]));
                 matvec_acc(t, &p[shape.w_self(1)..], node(1), inp, None);
                 add_bias(t, &p[shape.b_self(1)..shape.b_self(1) + out], None);
                 // obstacles: robot (2) and target (4) messages computed once
-                let mut s24 = vec![ZERO; 2 * out];
-                let (s2, s4) = s24.split_at_mut(out);
+                let (s2, s4) = zeroed(s24, 2 * out).split_at_mut(out);
                 matvec_acc(s2, &p[shape.w_msg(2)..], node(0), inp, None);
                 add_bias(s2, &p[shape.b_msg(2)..shape.b_msg(2) + out], None);
                 matvec_acc(s4, &p[shape.w_msg(4)..], node(1), inp, None);
@@ -646,23 +673,16 @@ impl FusedGnn {
                         inp,
                         None,
                     );
-                    add_bias(
-                        o,
-                        &p[shape.b_msg(6)..shape.b_msg(6) + out],
-                        Some(&group.ysum[u + 2]),
-                    );
+                    add_bias(o, &p[shape.b_msg(6)..shape.b_msg(6) + out], Some(&ysum[u + 2]));
                     matvec_acc(o, &p[shape.w_self(2)..], node(u + 2), inp, None);
                     add_bias(o, &p[shape.b_self(2)..shape.b_self(2) + out], None);
                 }
             }
             // The activation, in place: `pre` becomes the next layer's input.
-            activate(self.activation, &mut pre);
-            group.agg.push(agg);
-            group.h.push(pre);
+            activate(self.activation, pre);
         }
-        (group.readout, group.argmax, group.argmin) =
-            eq19_readout(group.h.last().expect("the output"), n, self.last_out());
-        group
+        eq19_readout(&hs[layers], n, self.last_out(), readout, argmax, argmin);
+        g
     }
 
     /// Accumulates the parameter gradients of one group into `dp` (lanes).
@@ -812,8 +832,13 @@ impl GroupedNetwork for FusedGnn {
         5 * self.last_out()
     }
 
+    fn spares(&self) -> Option<&Spares<Group>> {
+        Some(&self.spares)
+    }
+
     fn group_forward(
         &self,
+        spare: Group,
         p: &[f32],
         nodes: &[f32],
         edges: &[f32],
@@ -821,7 +846,7 @@ impl GroupedNetwork for FusedGnn {
         n: usize,
         first: usize,
     ) -> Group {
-        self.forward_group_fast(p, nodes, edges, b, n, first)
+        self.forward_group_fast(spare, p, nodes, edges, b, n, first)
     }
 
     fn group_output<'a>(&self, g: &'a Group) -> &'a [L] {
@@ -865,6 +890,36 @@ mod tests {
             weighted_rows_blocks(&mut blocked, &x, rows);
             let bits = |v: &[L]| -> Vec<u32> { v.iter().flatten().map(|x| x.to_bits()).collect() };
             assert_eq!(bits(&one_pass), bits(&blocked), "width {width}");
+        }
+    }
+
+    /// A used group, refilled, holds what a new one does, whatever graph
+    /// size it held before (larger or smaller).
+    #[test]
+    fn a_refilled_group_is_a_new_one_bit_for_bit() {
+        let net = FusedGnn::new(&[10, 8], Activation::Relu);
+        let wave = |len: usize, salt: f32| -> Vec<f32> {
+            (0..len).map(|k| (k as f32 * 0.61 + salt).sin()).collect()
+        };
+        let p = wave(net.param_count(), 0.5);
+        let bits = |g: &Group| -> Vec<u32> {
+            let lanes =
+                g.h.iter()
+                    .chain(&g.agg)
+                    .flatten()
+                    .chain(&g.y)
+                    .chain(&g.ysum)
+                    .chain(&g.readout);
+            let values = lanes.flatten().map(|x| x.to_bits());
+            let extrema = g.argmax.iter().chain(&g.argmin).flatten().map(|&i| i as u32);
+            values.chain(extrema).collect()
+        };
+        let mut used = Group::default();
+        for (n, b) in [(9, 8), (5, 3), (12, 11), (9, 5)] {
+            let (nodes, att) = (wave(b * n * NODE_FEATURES, n as f32), wave(b * n * n, b as f32));
+            let fresh = net.forward_group(Group::default(), &p, &nodes, &att, b, n, 0);
+            used = net.forward_group(used, &p, &nodes, &att, b, n, 0);
+            assert_eq!(bits(&used), bits(&fresh), "{b} graphs of {n} nodes");
         }
     }
 

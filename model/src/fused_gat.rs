@@ -85,7 +85,7 @@ pub struct FusedGat {
 }
 
 /// One group of up to eight graphs and what its backward needs.
-#[derive(Debug)]
+#[derive(Debug, Default)]
 pub(crate) struct Group {
     n: usize,
     /// Layer inputs `h[layer][node * in + k]`, and the last layer's output.
@@ -243,7 +243,8 @@ impl FusedGat {
             .iter()
             .map(|x| x.to_array())
             .collect();
-        let (readout, argmax, argmin) = eq19_readout(&last, n, self.last_out());
+        let (mut readout, mut argmax, mut argmin) = Default::default();
+        eq19_readout(&last, n, self.last_out(), &mut readout, &mut argmax, &mut argmin);
         Group {
             n,
             h,
@@ -498,6 +499,7 @@ impl GroupedNetwork for FusedGat {
 
     fn group_forward(
         &self,
+        _spare: Group,
         p: &[f32],
         nodes: &[f32],
         _edges: &[f32],

@@ -19,7 +19,7 @@ use crate::fused::{
     activate, activation_back, add_bias, eq19_readout, eq19_readout_back, linear_back, matvec_acc, wanted,
     weighted_rows_acc, zeroed,
 };
-use crate::lanes::{lanes_mut, load_group, prefetch, Avx2, GroupedNetwork, GroupedOp, L, LANES, ZERO};
+use crate::lanes::{lanes_mut, load_group, prefetch, Avx2, GroupedNetwork, GroupedOp, Spares, L, LANES};
 use wide::f32x8 as V;
 
 /// One layer's place in the flat parameters (`Dense::flat` of the layers:
@@ -45,10 +45,11 @@ impl LayerShape {
 pub struct FusedGcn {
     layers: Vec<LayerShape>,
     activation: Activation,
+    spares: Spares<Group>,
 }
 
 /// One group of up to eight graphs and what its backward needs.
-#[derive(Debug)]
+#[derive(Debug, Default)]
 pub(crate) struct Group {
     n: usize,
     /// The normalised adjacency, `a[src * n + dst]`.
@@ -83,7 +84,11 @@ impl FusedGcn {
             layers.push(l);
             inp = out;
         }
-        Self { layers, activation }
+        Self {
+            layers,
+            activation,
+            spares: Spares::default(),
+        }
     }
 
     /// Applies the op.
@@ -97,8 +102,10 @@ impl FusedGcn {
 
     /// [`FusedGcn::forward_group`], compiled for AVX2 where the CPU has it;
     /// the arithmetic, and so every result, is the same on either path.
+    #[allow(clippy::too_many_arguments)]
     fn forward_group_fast(
         &self,
+        spare: Group,
         p: &[f32],
         nodes: &[f32],
         adj: &[f32],
@@ -109,15 +116,17 @@ impl FusedGcn {
         #[cfg(target_arch = "x86_64")]
         if Avx2::detect().is_some() {
             // SAFETY: an `Avx2` exists only where the CPU runs AVX2.
-            return unsafe { self.forward_group_avx2(p, nodes, adj, b, n, first) };
+            return unsafe { self.forward_group_avx2(spare, p, nodes, adj, b, n, first) };
         }
-        self.forward_group(p, nodes, adj, b, n, first)
+        self.forward_group(spare, p, nodes, adj, b, n, first)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
+    #[allow(clippy::too_many_arguments)]
     unsafe fn forward_group_avx2(
         &self,
+        spare: Group,
         p: &[f32],
         nodes: &[f32],
         adj: &[f32],
@@ -125,7 +134,7 @@ impl FusedGcn {
         n: usize,
         first: usize,
     ) -> Group {
-        self.forward_group(p, nodes, adj, b, n, first)
+        self.forward_group(spare, p, nodes, adj, b, n, first)
     }
 
     /// [`FusedGcn::backward_group`], compiled for AVX2 where the CPU has it.
@@ -151,10 +160,13 @@ impl FusedGcn {
         self.backward_group(p, g, dr, dp, scratch)
     }
 
-    /// Loads graphs `first..first + 8` (zero-padded past `b`) and runs the forward pass.
+    /// Loads graphs `first..first + 8` (zero-padded past `b`) into `g` and
+    /// runs the forward pass there, every buffer refilled in place.
+    #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn forward_group(
         &self,
+        mut g: Group,
         p: &[f32],
         nodes: &[f32],
         adj: &[f32],
@@ -162,22 +174,33 @@ impl FusedGcn {
         n: usize,
         first: usize,
     ) -> Group {
-        let (mut h0, mut a) = (Vec::new(), Vec::new());
-        load_group(nodes, b, n * NODE_FEATURES, first, &mut h0);
-        load_group(adj, b, n * n, first, &mut a);
-        let mut h = vec![h0];
-        let mut aggs = Vec::with_capacity(self.layers.len());
-        for shape in &self.layers {
+        let layers = self.layers.len();
+        g.n = n;
+        g.h.resize_with(layers + 1, Vec::new);
+        g.agg.resize_with(layers, Vec::new);
+        let Group {
+            a,
+            h: hs,
+            agg: aggs,
+            readout,
+            argmax,
+            argmin,
+            ..
+        } = &mut g;
+        load_group(nodes, b, n * NODE_FEATURES, first, &mut hs[0]);
+        load_group(adj, b, n * n, first, a);
+        for (li, shape) in self.layers.iter().enumerate() {
             let (inp, out) = (shape.inp, shape.out);
-            let x = h.last().expect("the input");
+            let (done, next) = hs.split_at_mut(li + 1);
+            let x = &done[li];
             // Every node's sources, itself included, in the order of
             // `ops::weighted_aggregate`.
-            let mut agg = vec![ZERO; n * inp];
+            let agg = zeroed(&mut aggs[li], n * inp);
             for u in 0..n {
                 let from = (0..n).map(|v| (v, a[v * n + u]));
                 weighted_rows_acc(&mut agg[u * inp..(u + 1) * inp], x, from);
             }
-            let mut pre = vec![ZERO; n * out];
+            let pre = zeroed(&mut next[0], n * out);
             let bias = &p[shape.bias()..shape.bias() + out];
             for u in 0..n {
                 let row = &mut pre[u * out..(u + 1) * out];
@@ -185,20 +208,10 @@ impl FusedGcn {
                 add_bias(row, bias, None);
             }
             // The activation, in place: `pre` becomes the next layer's input.
-            activate(self.activation, &mut pre);
-            aggs.push(agg);
-            h.push(pre);
+            activate(self.activation, pre);
         }
-        let (readout, argmax, argmin) = eq19_readout(h.last().expect("the output"), n, self.last_out());
-        Group {
-            n,
-            a,
-            h,
-            agg: aggs,
-            readout,
-            argmax,
-            argmin,
-        }
+        eq19_readout(&hs[layers], n, self.last_out(), readout, argmax, argmin);
+        g
     }
 
     /// Accumulates the parameter gradients of one group into `dp` (lanes).
@@ -250,8 +263,13 @@ impl GroupedNetwork for FusedGcn {
         5 * self.last_out()
     }
 
+    fn spares(&self) -> Option<&Spares<Group>> {
+        Some(&self.spares)
+    }
+
     fn group_forward(
         &self,
+        spare: Group,
         p: &[f32],
         nodes: &[f32],
         edges: &[f32],
@@ -259,7 +277,7 @@ impl GroupedNetwork for FusedGcn {
         n: usize,
         first: usize,
     ) -> Group {
-        self.forward_group_fast(p, nodes, edges, b, n, first)
+        self.forward_group_fast(spare, p, nodes, edges, b, n, first)
     }
 
     fn group_output<'a>(&self, g: &'a Group) -> &'a [L] {

@@ -261,6 +261,37 @@ pub fn lanes_mut(v: &mut [f32x8]) -> &mut [L] {
     bytemuck::cast_slice_mut(v)
 }
 
+/// Most groups a network keeps for reuse (the groups of 8,192 graphs).
+const MAX_SPARES: usize = 1024;
+
+/// A network's groups whose forward pass is done with (walked back, or
+/// never wanted), kept for later forward passes to fill again. A
+/// minibatch's groups live from its forward pass to its backward, so fresh
+/// ones each time took the allocator's slow path and zeroed fresh pages.
+/// Clones share the groups (an op's network is a clone of the model's).
+#[derive(Debug, Default)]
+pub(crate) struct Spares<G>(std::sync::Arc<std::sync::Mutex<Vec<G>>>);
+
+impl<G> Clone for Spares<G> {
+    fn clone(&self) -> Self {
+        Self(self.0.clone())
+    }
+}
+
+impl<G: Default> Spares<G> {
+    /// A kept group, or a new empty one.
+    fn take(&self) -> G {
+        self.0.lock().expect("the spares lock").pop().unwrap_or_default()
+    }
+
+    /// Keeps `groups` for reuse, up to [`MAX_SPARES`].
+    fn keep(&self, groups: impl IntoIterator<Item = G>) {
+        let mut spares = self.0.lock().expect("the spares lock");
+        let room = MAX_SPARES.saturating_sub(spares.len());
+        spares.extend(groups.into_iter().take(room));
+    }
+}
+
 /// A network a fused op runs group by group, `LANES` graphs side by side:
 /// the batch loops, the cache of the forward pass for the backward, and the
 /// sum of the gradient's lanes are [`forward_groups`] and
@@ -269,17 +300,24 @@ pub(crate) trait GroupedNetwork {
     /// The op's name in candle's errors.
     const NAME: &'static str;
     /// One group's forward pass, kept for its backward.
-    type Group;
+    type Group: Default;
     /// The backward's working buffers, reused from group to group.
     type Scratch: Default;
     /// Number of parameters the network expects.
     fn param_count(&self) -> usize;
     /// A graph's output width.
     fn out_width(&self) -> usize;
+    /// Where the network keeps its used groups, if it reuses them.
+    fn spares(&self) -> Option<&Spares<Self::Group>> {
+        None
+    }
     /// Graphs `first..first + LANES` of the batch (`b` graphs of `n` nodes;
-    /// `edges` the batch's `[B, N, N]` edge weights, which a network may ignore).
+    /// `edges` the batch's `[B, N, N]` edge weights, which a network may
+    /// ignore), in `spare`: a used group (its buffers reused), or a new one.
+    #[allow(clippy::too_many_arguments)]
     fn group_forward(
         &self,
+        spare: Self::Group,
         p: &[f32],
         nodes: &[f32],
         edges: &[f32],
@@ -318,7 +356,8 @@ pub(crate) fn forward_groups<N: GroupedNetwork>(
     let mut out = vec![0.0f32; b * width];
     let mut groups = Vec::with_capacity(b.div_ceil(LANES));
     for first in (0..b).step_by(LANES) {
-        let g = net.group_forward(p, nodes, edges, b, n, first);
+        let spare = net.spares().map(Spares::take).unwrap_or_default();
+        let g = net.group_forward(spare, p, nodes, edges, b, n, first);
         for l in 0..LANES.min(b - first) {
             for (k, v) in net.group_output(&g).iter().enumerate() {
                 out[(first + l) * width + k] = v[l];
@@ -366,6 +405,9 @@ pub(crate) fn backward_groups<N: GroupedNetwork>(
             }
         }
         net.group_backward(&p, &g, &dout, &mut dp, &mut scratch);
+        if let Some(spares) = net.spares() {
+            spares.keep([g]);
+        }
     }
     // Lanes past the batch carry a zero gradient, hence zero sums.
     let flat: Vec<f32> = lanes(&dp).iter().map(|x| x.iter().sum()).collect();
@@ -396,6 +438,17 @@ where
         params
             .contiguous()?
             .apply_op3(&nodes.contiguous()?, &edges.contiguous()?, op)
+    }
+}
+
+/// A forward pass no backward took (an actor's, an evaluation's) gives its
+/// groups back.
+impl<N: GroupedNetwork> Drop for GroupedOp<N> {
+    fn drop(&mut self) {
+        let cached = self.cache.get_mut().ok().and_then(Option::take);
+        if let (Some(groups), Some(spares)) = (cached, self.net.spares()) {
+            spares.keep(groups);
+        }
     }
 }
 
