@@ -353,11 +353,14 @@ pub(crate) fn wanted(on: bool, d: &mut [L]) -> Option<&mut [L]> {
 
 #[inline(always)]
 pub(crate) fn add_bias(acc: &mut [L], b: &[f32], scale: Option<&L>) {
+    // As `wide` vectors: the lane loops, inlined into the layers, were
+    // vectorised across the outputs or not at all.
     for (a, &bj) in acc.iter_mut().zip(b) {
-        match scale {
-            Some(y) => (0..LANES).for_each(|l| a[l] += y[l] * bj),
-            None => (0..LANES).for_each(|l| a[l] += bj),
-        }
+        let sum = match scale {
+            Some(y) => V::from(*a) + V::from(*y) * V::splat(bj),
+            None => V::from(*a) + V::splat(bj),
+        };
+        *a = sum.to_array();
     }
 }
 
