@@ -279,9 +279,12 @@ impl<G> Clone for Spares<G> {
 }
 
 impl<G: Default> Spares<G> {
-    /// A kept group, or a new empty one.
-    fn take(&self) -> G {
-        self.0.lock().expect("the spares lock").pop().unwrap_or_default()
+    /// Up to `count` kept groups, one lock for all (a minibatch's shares
+    /// take theirs at the same time, each from its own thread).
+    fn take(&self, count: usize) -> Vec<G> {
+        let mut spares = self.0.lock().expect("the spares lock");
+        let from = spares.len().saturating_sub(count);
+        spares.split_off(from)
     }
 
     /// Keeps `groups` for reuse, up to [`MAX_SPARES`].
@@ -355,8 +358,9 @@ pub(crate) fn forward_groups<N: GroupedNetwork>(
     let width = net.out_width();
     let mut out = vec![0.0f32; b * width];
     let mut groups = Vec::with_capacity(b.div_ceil(LANES));
+    let mut spares = net.spares().map_or_else(Vec::new, |s| s.take(b.div_ceil(LANES)));
     for first in (0..b).step_by(LANES) {
-        let spare = net.spares().map(Spares::take).unwrap_or_default();
+        let spare = spares.pop().unwrap_or_default();
         let g = net.group_forward(spare, p, nodes, edges, b, n, first);
         for l in 0..LANES.min(b - first) {
             for (k, v) in net.group_output(&g).iter().enumerate() {
@@ -392,6 +396,7 @@ pub(crate) fn backward_groups<N: GroupedNetwork>(
     };
     let mut dp = vec![f32x8::ZERO; p.len()];
     let (mut dout, mut scratch) = (vec![ZERO; width], N::Scratch::default());
+    let mut used = Vec::with_capacity(groups.len());
     let mut groups = groups.into_iter().peekable();
     for first in (0..b).step_by(LANES) {
         let g = groups.next().expect("a group per LANES graphs");
@@ -405,9 +410,10 @@ pub(crate) fn backward_groups<N: GroupedNetwork>(
             }
         }
         net.group_backward(&p, &g, &dout, &mut dp, &mut scratch);
-        if let Some(spares) = net.spares() {
-            spares.keep([g]);
-        }
+        used.push(g);
+    }
+    if let Some(spares) = net.spares() {
+        spares.keep(used);
     }
     // Lanes past the batch carry a zero gradient, hence zero sums.
     let flat: Vec<f32> = lanes(&dp).iter().map(|x| x.iter().sum()).collect();
