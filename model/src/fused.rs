@@ -345,6 +345,28 @@ fn weighted_rows_blocks(dst: &mut [L], x: &[L], rows: impl Iterator<Item = (usiz
     }
 }
 
+/// A refilled group's inputs: its per-layer buffers sized (`layers + 1`
+/// layer inputs, `layers` aggregates, each refilled by its layer), the
+/// graphs' node features loaded into `h[0]` and their edge weights into
+/// `edge_lanes`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub(crate) fn load_inputs(
+    h: &mut Vec<Vec<L>>,
+    agg: &mut Vec<Vec<L>>,
+    edge_lanes: &mut Vec<L>,
+    layers: usize,
+    (nodes, edges): (&[f32], &[f32]),
+    b: usize,
+    n: usize,
+    first: usize,
+) {
+    h.resize_with(layers + 1, Vec::new);
+    agg.resize_with(layers, Vec::new);
+    load_group(nodes, b, n * NODE_FEATURES, first, &mut h[0]);
+    load_group(edges, b, n * n, first, edge_lanes);
+}
+
 /// `d` where a gradient is wanted, none where it would go unused.
 #[inline(always)]
 pub(crate) fn wanted(on: bool, d: &mut [L]) -> Option<&mut [L]> {
@@ -599,8 +621,6 @@ impl FusedGnn {
     ) -> Group {
         let layers = self.layers.len();
         g.n = n;
-        g.h.resize_with(layers + 1, Vec::new);
-        g.agg.resize_with(layers, Vec::new);
         let Group {
             y,
             h: hs,
@@ -612,8 +632,7 @@ impl FusedGnn {
             argmin,
             ..
         } = &mut g;
-        load_group(nodes, b, n * NODE_FEATURES, first, &mut hs[0]);
-        load_group(att, b, n * n, first, y);
+        load_inputs(hs, aggs, y, layers, (nodes, att), b, n, first);
         let n_obs = n - 2;
         let ysum = zeroed(ysum, n);
         for (u, s) in ysum.iter_mut().enumerate() {
@@ -874,15 +893,18 @@ impl GroupedNetwork for FusedGnn {
 mod tests {
     use super::*;
 
+    /// `len` lane vectors of a sine wave (its step and phase given).
+    fn wave_lanes(len: usize, step: f32, phase: f32) -> Vec<L> {
+        (0..len)
+            .map(|j| std::array::from_fn(|l| ((j * LANES + l) as f32 * step + phase).sin()))
+            .collect()
+    }
+
     /// Each width's one-pass sums are the blocks' bit for bit, onto values
     /// already there, with rows skipped as the aggregation skips a node.
     #[test]
     fn the_one_pass_weighted_rows_are_the_blocked_ones_bit_for_bit() {
-        let lanes_of = |len: usize, salt: f32| -> Vec<L> {
-            (0..len)
-                .map(|j| std::array::from_fn(|l| ((j * LANES + l) as f32 * 0.53 + salt).sin()))
-                .collect()
-        };
+        let lanes_of = |len: usize, salt: f32| wave_lanes(len, 0.53, salt);
         for width in [6, 8, 10] {
             let n = 9;
             let (x, y) = (lanes_of(n * width, 1.0), lanes_of(n, 2.0));
@@ -931,11 +953,7 @@ mod tests {
     /// the bias scale and the input gradient.
     #[test]
     fn the_sized_linear_backward_is_the_general_one_bit_for_bit() {
-        let lanes_of = |len: usize, salt: f32| -> Vec<L> {
-            (0..len)
-                .map(|j| std::array::from_fn(|l| ((j * LANES + l) as f32 * 0.37 + salt).sin()))
-                .collect()
-        };
+        let lanes_of = |len: usize, salt: f32| wave_lanes(len, 0.37, salt);
         let bits = |v: &[L]| -> Vec<u32> { v.iter().flatten().map(|x| x.to_bits()).collect() };
         for (inp, out) in [(6, 10), (10, 8)] {
             for rows in [1, 7] {

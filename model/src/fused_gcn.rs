@@ -16,10 +16,10 @@ use shm_types::NODE_FEATURES;
 
 use crate::config::Activation;
 use crate::fused::{
-    activate, activation_back, add_bias, eq19_readout, eq19_readout_back, linear_back, matvec_acc, wanted,
-    weighted_rows_acc, zeroed,
+    activate, activation_back, add_bias, eq19_readout, eq19_readout_back, linear_back, load_inputs,
+    matvec_acc, wanted, weighted_rows_acc, zeroed,
 };
-use crate::lanes::{lanes_mut, load_group, prefetch, Avx2, GroupedNetwork, GroupedOp, Spares, L, LANES};
+use crate::lanes::{lanes_mut, prefetch, Avx2, GroupedNetwork, GroupedOp, Spares, L, LANES};
 use wide::f32x8 as V;
 
 /// One layer's place in the flat parameters (`Dense::flat` of the layers:
@@ -176,8 +176,6 @@ impl FusedGcn {
     ) -> Group {
         let layers = self.layers.len();
         g.n = n;
-        g.h.resize_with(layers + 1, Vec::new);
-        g.agg.resize_with(layers, Vec::new);
         let Group {
             a,
             h: hs,
@@ -187,8 +185,7 @@ impl FusedGcn {
             argmin,
             ..
         } = &mut g;
-        load_group(nodes, b, n * NODE_FEATURES, first, &mut hs[0]);
-        load_group(adj, b, n * n, first, a);
+        load_inputs(hs, aggs, a, layers, (nodes, adj), b, n, first);
         for (li, shape) in self.layers.iter().enumerate() {
             let (inp, out) = (shape.inp, shape.out);
             let (done, next) = hs.split_at_mut(li + 1);
