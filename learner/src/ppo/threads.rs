@@ -1,25 +1,54 @@
 //! The one way the update runs work on several threads: a share each.
 
-/// `f` of every item, the first on this thread and each other on a thread
-/// of its own, the results in the items' order. The threads live for this
-/// call only: a minibatch's shares are few, and a spawn costs microseconds
-/// against a share's milliseconds.
+use std::sync::{Arc, Mutex};
+
+/// `f` of every item, the first on this thread and each other on a worker
+/// of its own, the results in the items' order. The workers are kept for
+/// the process (one per other item, [`workers`]): threads spawned anew for
+/// each minibatch started every step with their allocator's caches cold.
+/// A candle op run on a worker that parallelises itself does so on that
+/// worker's pool, as it would on a thread of its own.
 pub fn each_on_a_thread<I: Sync, T: Send>(items: &[I], f: impl Fn(&I) -> T + Sync) -> Vec<T> {
     let Some((first, others)) = items.split_first() else {
         return Vec::new();
     };
-    let f = &f;
-    std::thread::scope(|scope| {
-        let others: Vec<_> = others.iter().map(|item| scope.spawn(move || f(item))).collect();
-        let first = f(first);
-        std::iter::once(first)
-            .chain(
-                others
-                    .into_iter()
-                    .map(|h| h.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic))),
-            )
-            .collect()
-    })
+    if others.is_empty() {
+        return vec![f(first)];
+    }
+    let rest: Vec<Mutex<Option<T>>> = others.iter().map(|_| Mutex::new(None)).collect();
+    let mut head = None;
+    workers(others.len()).in_place_scope(|scope| {
+        // Once on every worker: worker k takes item k + 1.
+        scope.spawn_broadcast(|_, worker| {
+            let k = worker.index();
+            let out = f(&others[k]);
+            *rest[k].lock().expect("a share's slot") = Some(out);
+        });
+        head = Some(f(first));
+    });
+    let rest = rest.into_iter().map(|slot| {
+        slot.into_inner()
+            .expect("a share's slot")
+            .expect("every worker ran")
+    });
+    head.into_iter().chain(rest).collect()
+}
+
+/// The process's pool of `n` workers, built on first use.
+fn workers(n: usize) -> Arc<rayon::ThreadPool> {
+    static POOLS: Mutex<Vec<(usize, Arc<rayon::ThreadPool>)>> = Mutex::new(Vec::new());
+    let mut pools = POOLS.lock().expect("the pools' lock");
+    if let Some((_, workers)) = pools.iter().find(|(size, _)| *size == n) {
+        return workers.clone();
+    }
+    let workers = rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .thread_name(|k| format!("share-{}", k + 1))
+        .build()
+        .expect("the share workers");
+    let workers = Arc::new(workers);
+    pools.push((n, workers.clone()));
+    workers
 }
 
 #[cfg(test)]
@@ -36,6 +65,12 @@ mod tests {
         ids.sort();
         ids.dedup();
         assert_eq!(ids.len(), 5, "one thread an item");
+        let again = each_on_a_thread(&items, |_| std::thread::current().id());
+        assert_eq!(
+            again[1..],
+            out[1..].iter().map(|o| o.1).collect::<Vec<_>>()[..],
+            "the same workers"
+        );
         assert!(each_on_a_thread(&[] as &[u64], |&k| k).is_empty());
     }
 
