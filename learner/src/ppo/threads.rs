@@ -44,11 +44,28 @@ fn workers(n: usize) -> Arc<rayon::ThreadPool> {
     let workers = rayon::ThreadPoolBuilder::new()
         .num_threads(n)
         .thread_name(|k| format!("share-{}", k + 1))
+        .start_handler(|_| block_stop_signals())
         .build()
         .expect("the share workers");
     let workers = Arc::new(workers);
     pools.push((n, workers.clone()));
     workers
+}
+
+/// Keeps Ctrl-C, SIGTERM and SIGHUP off this thread: the process's
+/// threads that wait for them, or are stopped by them, take them, as before
+/// the workers existed.
+fn block_stop_signals() {
+    // SAFETY: the set is initialised by sigemptyset before use, and
+    // pthread_sigmask only changes this thread's mask.
+    unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        for signal in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
+            libc::sigaddset(&mut set, signal);
+        }
+        libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut());
+    }
 }
 
 #[cfg(test)]

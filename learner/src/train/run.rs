@@ -187,6 +187,9 @@ pub fn train(config: &Config, source: &mut dyn TransitionSource, opts: &RunOptio
         let source_before = source.save_state()?;
         let collected = match source.collect(&run.model, run.state.iteration as u64, &mut buffer) {
             Err(e) if e.is::<Interrupted>() => {
+                // A source stops only on a termination request, whichever
+                // handler saw it first.
+                stop::request();
                 run.state.source = source_before;
                 break;
             }

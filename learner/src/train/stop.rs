@@ -56,6 +56,14 @@ pub fn install() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Records a stop request that a wait reported first: iceoryx2's
+/// WaitSet sees a termination signal through its own handler, which may run
+/// on another thread a moment before this module's flag is set.
+pub fn request() {
+    FLAG.get_or_init(|| Arc::new(AtomicBool::new(false)))
+        .store(true, Ordering::Relaxed);
+}
+
 /// Whether a stop was requested.
 pub fn requested() -> bool {
     FLAG.get().is_some_and(|f| f.load(Ordering::Relaxed))
