@@ -60,13 +60,15 @@ pub fn prefetch<T>(values: &[T]) {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        // Every 64-byte line the values touch: one address a line, and the
-        // last value for the line a misaligned start leaves over.
-        let per_line = (64 / std::mem::size_of::<T>().max(1)).max(1);
-        let lines = values.iter().step_by(per_line).chain(values.last());
-        for v in lines {
-            // SAFETY: a prefetch reads nothing and cannot fault; SSE is part of x86-64.
-            unsafe { _mm_prefetch::<_MM_HINT_T0>((v as *const T).cast()) };
+        // Every 64-byte line the values touch, whatever their size: one
+        // address a line, and the last byte for the line a misaligned start
+        // leaves over.
+        let start = values.as_ptr().cast::<i8>();
+        let bytes = std::mem::size_of_val(values);
+        for offset in (0..bytes).step_by(64).chain(bytes.checked_sub(1)) {
+            // SAFETY: a prefetch reads nothing and cannot fault; SSE is part
+            // of x86-64. `offset` is inside the slice's bytes.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(start.add(offset)) };
         }
     }
     #[cfg(not(target_arch = "x86_64"))]

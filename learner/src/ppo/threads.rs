@@ -4,7 +4,7 @@ use std::sync::{Arc, Mutex};
 
 /// `f` of every item, the first on this thread and each other on a worker
 /// of its own, the results in the items' order. The workers are kept for
-/// the process (one per other item, [`workers`]): threads spawned anew for
+/// the process (one per other item): threads spawned anew for
 /// each minibatch started every step with their allocator's caches cold.
 /// A candle op run on a worker that parallelises itself does so on that
 /// worker's pool, as it would on a thread of its own.
