@@ -114,33 +114,42 @@ fn matvec_acc_n<const N: usize>(acc: &mut [L], w: &[f32], x: &[L], scale: Option
 #[inline(always)]
 fn matvec_acc_dyn(acc: &mut [L], w: &[f32], x: &[L], inp: usize, scale: Option<&L>) {
     let x = &x[..inp];
-    let finish = |a: &mut L, s: &L| match scale {
-        Some(y) => (0..LANES).for_each(|l| a[l] += y[l] * s[l]),
-        None => (0..LANES).for_each(|l| a[l] += s[l]),
-    };
-    let mut blocks = acc.chunks_exact_mut(4);
+    // Four rows at a time, then a pair, then one: the last rows of a width
+    // such as 10 run as one pair of sums instead of two chains one after
+    // the other.
     let mut j = 0;
+    let mut blocks = acc.chunks_exact_mut(4);
     for block in &mut blocks {
-        let rows: [&[f32]; 4] = std::array::from_fn(|r| &w[(j + r) * inp..(j + r + 1) * inp]);
-        let mut s = [ZERO; 4];
-        for (i, xi) in x.iter().enumerate() {
-            for r in 0..4 {
-                fma_scalar(&mut s[r], rows[r][i], xi);
-            }
-        }
-        for (a, s) in block.iter_mut().zip(&s) {
-            finish(a, s);
-        }
+        matvec_rows::<4>(block, &w[j * inp..], x, scale);
         j += 4;
     }
-    for a in blocks.into_remainder() {
-        let row = &w[j * inp..(j + 1) * inp];
-        let mut s = ZERO;
-        for (&wi, xi) in row.iter().zip(x) {
-            fma_scalar(&mut s, wi, xi);
+    let mut pairs = blocks.into_remainder().chunks_exact_mut(2);
+    for pair in &mut pairs {
+        matvec_rows::<2>(pair, &w[j * inp..], x, scale);
+        j += 2;
+    }
+    for one in pairs.into_remainder().chunks_exact_mut(1) {
+        matvec_rows::<1>(one, &w[j * inp..], x, scale);
+    }
+}
+
+/// The `R` rows of [`matvec_acc_dyn`] from `acc[0]` on, their weights
+/// from `w[0]` on: `R` independent sums over `i`, each in order.
+#[inline(always)]
+fn matvec_rows<const R: usize>(acc: &mut [L], w: &[f32], x: &[L], scale: Option<&L>) {
+    let inp = x.len();
+    let rows: [&[f32]; R] = std::array::from_fn(|r| &w[r * inp..(r + 1) * inp]);
+    let mut s = [ZERO; R];
+    for (i, xi) in x.iter().enumerate() {
+        for r in 0..R {
+            fma_scalar(&mut s[r], rows[r][i], xi);
         }
-        finish(a, &s);
-        j += 1;
+    }
+    for (a, s) in acc.iter_mut().zip(&s) {
+        match scale {
+            Some(y) => (0..LANES).for_each(|l| a[l] += y[l] * s[l]),
+            None => (0..LANES).for_each(|l| a[l] += s[l]),
+        }
     }
 }
 
@@ -683,10 +692,12 @@ impl FusedGnn {
                 add_bias(s4, &p[shape.b_msg(4)..shape.b_msg(4) + out], None);
                 for u in 0..n_obs {
                     let o = &mut obs[u * out..(u + 1) * out];
-                    let (y0u, y1u) = (y[u + 2], y[n + u + 2]);
+                    // As `wide` vectors (see `add_bias`): the lane loop
+                    // was vectorised across the outputs, a lane at a time.
+                    let (y0u, y1u) = (V::from(y[u + 2]), V::from(y[n + u + 2]));
                     for (oj, (a, b)) in o.iter_mut().zip(s2.iter().zip(&*s4)) {
-                        fma_lanes(oj, &y0u, a);
-                        fma_lanes(oj, &y1u, b);
+                        let t = V::from(*oj) + y0u * V::from(*a);
+                        *oj = (t + y1u * V::from(*b)).to_array();
                     }
                     matvec_acc(
                         o,
