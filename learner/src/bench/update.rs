@@ -84,14 +84,19 @@ pub fn sample_graphs(config: &Config, count: usize) -> anyhow::Result<(Vec<f32>,
     Ok((nodes, att, n))
 }
 
+/// The largest batch whose `act` is timed.
+const LARGEST_ACT_BATCH: usize = 64;
+
 /// Measures `reps` minibatch steps and forward passes. The rollout buffer
 /// has an iteration's transitions (`ppo.n_envs * ppo.n_steps`, the sampled
 /// graphs repeated) and each minibatch is the next slice of a shuffled
 /// order, as in training: gathering random rows from tens of megabytes
 /// misses the caches, where a minibatch's own rows in order would not.
 pub fn bench_update(config: &Config, minibatch: usize, reps: usize) -> anyhow::Result<UpdateBench> {
+    anyhow::ensure!(minibatch > 0, "--minibatch: at least one graph, got 0");
     let model = ActorCritic::new(&config.model)?;
-    let (nodes, att, n) = sample_graphs(config, minibatch)?;
+    // Enough graphs for the minibatch and for the largest `act` batch below.
+    let (nodes, att, n) = sample_graphs(config, minibatch.max(LARGEST_ACT_BATCH))?;
     let transitions = (config.ppo.n_envs * config.ppo.n_steps).max(minibatch);
     let mut buffer = RolloutBuffer::new(1, transitions, n);
     // Every slot filled, the sampled graphs over and over.
@@ -164,10 +169,29 @@ pub fn bench_update(config: &Config, minibatch: usize, reps: usize) -> anyhow::R
         optimizer_ms: per_rep_ms(phases.optimizer_s),
         infer_us_b1: infer(1)?,
         infer_us_b16: infer(16)?,
-        infer_us_b64: infer(64)?,
+        infer_us_b64: infer(LARGEST_ACT_BATCH)?,
         nodes: n,
         minibatch,
         threads,
         model: config.model.kind.name().to_string(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_minibatch_smaller_than_the_timed_act_batches_is_measured() {
+        let config = Config::default();
+        let r = bench_update(&config, 8, 1).expect("eight graphs a minibatch");
+        assert_eq!(r.minibatch, 8);
+        assert!(r.update_ms > 0.0 && r.infer_us_b64 > 0.0, "{r:?}");
+    }
+
+    #[test]
+    fn an_empty_minibatch_is_refused_by_name() {
+        let err = bench_update(&Config::default(), 0, 1).unwrap_err().to_string();
+        assert!(err.contains("--minibatch"), "{err}");
+    }
 }
