@@ -929,6 +929,36 @@ mod tests {
         }
     }
 
+    /// Every output width's rows (blocks of four, a pair, a single row)
+    /// give each row's own sum bit for bit: `acc += scale * sum_i w_i x_i`,
+    /// the sum over `i` in order, for the paper's input widths and another.
+    #[test]
+    fn a_matvec_of_any_width_is_each_row_alone_bit_for_bit() {
+        for inp in [6, 8, 10, 3] {
+            for out in 1..=11 {
+                let w: Vec<f32> = (0..out * inp).map(|k| (k as f32 * 0.37 + 0.2).sin()).collect();
+                let x = wave_lanes(inp, 0.71, 1.5);
+                let scale = wave_lanes(1, 0.29, 0.4)[0];
+                let start = wave_lanes(out, 0.43, 2.5);
+                for sc in [None, Some(&scale)] {
+                    let mut acc = start.clone();
+                    matvec_acc(&mut acc, &w, &x, inp, sc);
+                    for (j, got) in acc.iter().enumerate() {
+                        let want: L = std::array::from_fn(|l| {
+                            let sum = (0..inp).fold(0.0f32, |s, i| s + w[j * inp + i] * x[i][l]);
+                            start[j][l] + sc.map_or(sum, |y| y[l] * sum)
+                        });
+                        assert_eq!(
+                            got.map(f32::to_bits),
+                            want.map(f32::to_bits),
+                            "{inp} -> {out}, row {j}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
     /// A used group, refilled, holds what a new one does, whatever graph
     /// size it held before (larger or smaller).
     #[test]
