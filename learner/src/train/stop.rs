@@ -12,6 +12,14 @@ use signal_hook::consts::{SIGINT, SIGTERM};
 use signal_hook::iterator::Signals;
 
 static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
+/// Whether [`install`] has run: apart from the flag, which [`request`] may
+/// create first.
+static INSTALLED: AtomicBool = AtomicBool::new(false);
+
+/// The stop flag, created on first use.
+fn flag() -> &'static Arc<AtomicBool> {
+    FLAG.get_or_init(|| Arc::new(AtomicBool::new(false)))
+}
 
 /// Signals closer than this to the first are the same request: a terminal's
 /// Ctrl-C or hang-up reaches the learner both from the terminal and through
@@ -27,11 +35,11 @@ pub struct Interrupted;
 /// stop request, from now on. iceoryx2's handler goes first, so that its
 /// WaitSets report the request too: call this before the first node.
 pub fn install() -> anyhow::Result<()> {
-    if FLAG.get().is_some() {
+    if INSTALLED.load(Ordering::Relaxed) {
         return Ok(());
     }
     actor::process::transport::catch_termination_requests()?;
-    let flag = FLAG.get_or_init(|| Arc::new(AtomicBool::new(false)));
+    let flag = flag();
     for signal in [SIGINT, SIGTERM] {
         // Set in the handler itself: a loop checking between steps sees it at once.
         signal_hook::flag::register(signal, flag.clone())?;
@@ -53,6 +61,7 @@ pub fn install() -> anyhow::Result<()> {
             }
         })
         .context("cannot start the thread that watches for stop requests")?;
+    INSTALLED.store(true, Ordering::Relaxed);
     Ok(())
 }
 
@@ -60,8 +69,7 @@ pub fn install() -> anyhow::Result<()> {
 /// WaitSet sees a termination signal through its own handler, which may run
 /// on another thread a moment before this module's flag is set.
 pub fn request() {
-    FLAG.get_or_init(|| Arc::new(AtomicBool::new(false)))
-        .store(true, Ordering::Relaxed);
+    flag().store(true, Ordering::Relaxed);
 }
 
 /// Whether a stop was requested.
