@@ -128,8 +128,9 @@ fn matvec_acc_dyn(acc: &mut [L], w: &[f32], x: &[L], inp: usize, scale: Option<&
         matvec_rows::<2>(pair, &w[j * inp..], x, scale);
         j += 2;
     }
-    for one in pairs.into_remainder().chunks_exact_mut(1) {
-        matvec_rows::<1>(one, &w[j * inp..], x, scale);
+    let last = pairs.into_remainder();
+    if !last.is_empty() {
+        matvec_rows::<1>(last, &w[j * inp..], x, scale);
     }
 }
 
